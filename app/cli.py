@@ -1,0 +1,140 @@
+"""`roomnav ...`: the one command-line entry point.
+
+Every expected failure (bad config, missing device, corrupt file) ends as one line on stderr and
+a non-zero exit code; a traceback means a bug in roomnav. Sub-command modules are imported
+lazily so `roomnav diag lidar` on the robot never imports the simulator or torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from app.config import Config, ConfigError, load_config
+
+EXIT_FAIL = 1  # a check or a mission failed
+EXIT_USAGE = 2  # bad configuration or arguments
+
+
+class CliError(Exception):
+    """An error the user can fix; printed as one line."""
+
+
+def _config(args: argparse.Namespace) -> Config:
+    return load_config(getattr(args, "config", None))
+
+
+def _setup_logs(cfg: Config, args: argparse.Namespace) -> None:
+    from app.log import setup_logging
+
+    level = "debug" if getattr(args, "verbose", False) else cfg.log.level
+    # Diagnostics and benchmarks print tables on stdout; keep library chatter to warnings there.
+    if getattr(args, "quiet_logs", False) and level == "info":
+        level = "warning"
+    setup_logging(level, cfg.log.format)
+
+
+def _cmd_diag(args: argparse.Namespace) -> int:
+    from app.diag import failed, render_json, render_table
+
+    cfg = _config(args)
+    _setup_logs(cfg, args)
+    devices = ["lidar", "drives", "camera"] if args.device == "hal" else [args.device]
+    checks = []
+    for device in devices:
+        module = importlib.import_module(f"app.diag.{device}")
+        checks += module.run(cfg, simulate=args.simulate, playback=args.playback, duration_s=args.duration)
+    sys.stdout.write((render_json(checks) if args.json else render_table(checks)) + "\n")
+    return EXIT_FAIL if failed(checks) else 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    cfg = _config(args)
+    _setup_logs(cfg, args)
+    module = importlib.import_module(f"app.bench.{args.target}")
+    text: str = module.main(cfg, quick=args.quick)
+    sys.stdout.write(text + "\n")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    cfg = _config(args)
+    _setup_logs(cfg, args)
+    from app import hal_demo
+
+    return hal_demo.main(cfg, duration_s=args.duration, out_dir=Path(args.out))
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    if args.action == "check":
+        load_config(args.file)
+        sys.stdout.write(f"{args.file}: OK\n")
+        return 0
+    from app.config import iter_keys
+
+    for key, tp, default in iter_keys():
+        sys.stdout.write(f"{key} = {default!r}  # {tp}\n")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="roomnav", description="Image-goal navigation over a sparse room graph.")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logs")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def with_config(sp: argparse.ArgumentParser) -> argparse.ArgumentParser:
+        sp.add_argument("--config", type=Path, default=None, help="TOML configuration file")
+        return sp
+
+    d = with_config(sub.add_parser("diag", help="field diagnostics of the hardware"))
+    d.add_argument("device", choices=["lidar", "drives", "camera", "hal"])
+    d.add_argument("--simulate", action="store_true", help="run against the built-in device emulators")
+    d.add_argument("--playback", default=None, help="camera: check a .bag/.db3 recording instead of a live camera")
+    d.add_argument("--duration", type=float, default=2.0, help="seconds to measure rates over")
+    d.add_argument("--json", action="store_true", help="machine-readable output")
+    d.set_defaults(func=_cmd_diag, quiet_logs=True)
+
+    b = with_config(sub.add_parser("bench", help="benchmarks (medians and p95 in this process)"))
+    b.add_argument("target", choices=["hal"])
+    b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
+    b.set_defaults(func=_cmd_bench, quiet_logs=True)
+
+    m = with_config(sub.add_parser("demo", help="the demo: the hardware layer against its emulators"))
+    m.add_argument("--duration", type=float, default=3.0)
+    m.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
+    m.set_defaults(func=_cmd_demo)
+
+    c = sub.add_parser("config", help="check a configuration file, or list every key")
+    c.add_argument("action", choices=["check", "keys"])
+    c.add_argument("file", nargs="?", type=Path)
+    c.set_defaults(func=_cmd_config)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from hal.types import HalError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except ConfigError as exc:
+        sys.stderr.write(f"roomnav: configuration error: {exc}\n")
+        return EXIT_USAGE
+    except HalError as exc:
+        sys.stderr.write(f"roomnav: {type(exc).__name__}: {exc}\n")
+        return EXIT_FAIL
+    except CliError as exc:
+        sys.stderr.write(f"roomnav: {exc}\n")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        sys.stderr.write("roomnav: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
