@@ -70,13 +70,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_config(args: argparse.Namespace) -> int:
     if args.action == "check":
+        if args.file is None:
+            raise CliError("config check needs a FILE")
         load_config(args.file)
         sys.stdout.write(f"{args.file}: OK\n")
         return 0
-    from app.config import iter_keys
+    from app.config import markdown_reference
 
-    for key, tp, default in iter_keys():
-        sys.stdout.write(f"{key} = {default!r}  # {tp}\n")
+    sys.stdout.write(markdown_reference() + "\n")
     return 0
 
 
@@ -92,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = with_config(sub.add_parser("diag", help="field diagnostics of the hardware"))
     d.add_argument("device", choices=["lidar", "drives", "camera", "hal"])
     d.add_argument("--simulate", action="store_true", help="run against the built-in device emulators")
-    d.add_argument("--playback", default=None, help="camera: check a .bag/.db3 recording instead of a live camera")
+    d.add_argument("--playback", default=None, help="camera: check a .bag/.db3 recording, not a live camera")
     d.add_argument("--duration", type=float, default=2.0, help="seconds to measure rates over")
     d.add_argument("--json", action="store_true", help="machine-readable output")
     d.set_defaults(func=_cmd_diag, quiet_logs=True)
@@ -107,8 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
     m.set_defaults(func=_cmd_demo)
 
-    c = sub.add_parser("config", help="check a configuration file, or list every key")
-    c.add_argument("action", choices=["check", "keys"])
+    c = sub.add_parser("config", help="check a configuration file, or print the key reference")
+    c.add_argument("action", choices=["check", "docs"])
     c.add_argument("file", nargs="?", type=Path)
     c.set_defaults(func=_cmd_config)
     return p

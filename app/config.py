@@ -132,7 +132,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a table [{where}], got {value!r}")
-        return _build(tp, value, where)
+        return _build(tp, value, where)  # type: ignore[arg-type]
     raise ConfigError(f"{where}: unsupported type {_type_name(tp)}")  # a bug in our dataclasses
 
 
@@ -231,6 +231,12 @@ def load_config(path: str | Path | None = None, environ: Mapping[str, str] | Non
     return config_from_dict(table, source)
 
 
+def _default(f: dataclasses.Field[Any]) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory()  # type: ignore[operator]
+
+
 def iter_keys(cls: type = Config, prefix: str = "") -> list[tuple[str, str, Any]]:
     """(dotted key, type name, default) for every key: the source of docs/config.md."""
     rows: list[tuple[str, str, Any]] = []
@@ -241,8 +247,7 @@ def iter_keys(cls: type = Config, prefix: str = "") -> list[tuple[str, str, Any]
         if dataclasses.is_dataclass(tp):
             rows.extend(iter_keys(tp, key))  # type: ignore[arg-type]
         else:
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-            rows.append((key, _type_name(tp), default))
+            rows.append((key, _type_name(tp), _default(f)))
     return rows
 
 
@@ -258,3 +263,45 @@ __all__ = [
     "iter_keys",
     "load_config",
 ]
+
+
+def _field_comments(cls: type) -> dict[str, str]:
+    """The ``# why`` comment after each field in the dataclass source: the key's documentation."""
+    import inspect
+    import re
+
+    comments: dict[str, str] = {}
+    for line in inspect.getsource(cls).splitlines():
+        m = re.match(r"\s+(\w+):[^#]*#\s*(.+)$", line)
+        if m:
+            comments[m.group(1)] = m.group(2).strip()
+    return comments
+
+
+def markdown_reference() -> str:
+    """The key table of docs/config.md, generated from the dataclasses (`roomnav config docs`)."""
+    lines = ["| key | type | default | meaning |", "|---|---|---|---|"]
+
+    def walk(cls: type, prefix: str) -> None:
+        hints = typing.get_type_hints(cls)
+        notes = _field_comments(cls)
+        for f in dataclasses.fields(cls):
+            key = f"{prefix}.{f.name}" if prefix else f.name
+            tp = hints[f.name]
+            if dataclasses.is_dataclass(tp):
+                walk(tp, key)  # type: ignore[arg-type]
+                continue
+            default = _default(f)
+            extra = []
+            if key in CHOICES:
+                extra.append("one of " + ", ".join(f"`{c}`" for c in CHOICES[key]))
+            if key in POSITIVE:
+                extra.append("> 0")
+            if key in NODE_IDS:
+                extra.append("1..127")
+            note = "; ".join([notes.get(f.name, ""), *extra]).strip("; ").replace("|", "\\|")
+            value = str(default).lower() if isinstance(default, bool) else repr(default).replace("'", '"')
+            lines.append(f"| `{key}` | {_type_name(tp)} | `{value}` | {note} |")
+
+    walk(Config, "")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""RoomNet in PyTorch (training only; the robot runs the exported ONNX graphs)."""
