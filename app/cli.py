@@ -81,6 +81,10 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+# Modules that add their own sub-commands: each has ``register(subparsers)`` and sets ``func``.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="roomnav", description="Image-goal navigation over a sparse room graph.")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logs")
@@ -112,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("action", choices=["check", "docs"])
     c.add_argument("file", nargs="?", type=Path)
     c.set_defaults(func=_cmd_config)
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
     return p
 
 
