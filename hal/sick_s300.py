@@ -429,16 +429,18 @@ class S300Parser:
         if not rules:
             self.stats.format_errors += 1
             return self._skip(pos, 1)
-        longest = 0
+        incomplete = False
         for rule, total in rules:
             if n - pos < total:
-                return None  # the rules are tried in order; this one needs more bytes first
-            longest = max(longest, total)
+                incomplete = True  # another rule may still match what has arrived
+                continue
             crc = buf[pos + total - 2] | (buf[pos + total - 1] << 8)
             if crc16_ccitt_false(buf, pos + 4, pos + total - 2) == crc:
                 self._accept(pos, total, rule, now, scans)
                 return pos + total
-        if self._header_inside(pos, longest):
+        if incomplete:
+            return None
+        if self._header_inside(pos, max(total for _, total in rules)):
             self.stats.truncated += 1
         else:
             self.stats.crc_errors += 1
