@@ -327,7 +327,8 @@ class S300Parser:
     the CRC); a rule given explicitly is the only one tried. ``address`` None accepts any device
     address. ``expected_beams`` None accepts any distance block length; the default, 541, makes the
     size word itself tell the rules apart, so a corrupt size is rejected at once instead of waited
-    for. The parser never raises on input: bad data is counted and skipped, and resynchronisation
+    for (with None, a corrupt but plausible size stalls the stream for up to ``MAX_TELEGRAM_BYTES``).
+    The parser never raises on input: bad data is counted and skipped, and resynchronisation
     searches for the next ``00 00 00 00 .. .. .. .. FF address`` header.
     """
 

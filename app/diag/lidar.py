@@ -206,7 +206,7 @@ def _skip_check(st: ParserStats) -> Check:
         "bytes skipped",
         verdict,
         f"{st.bytes_skipped} B",
-        f"<= {SKIP_WARN:.0%} after the first telegram",
+        f"<= {SKIP_WARN:.0%} beyond 2 telegrams",
         f"of {st.bytes_in} B received",
     )
 
