@@ -82,7 +82,7 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own sub-commands: each has ``register(subparsers)`` and sets ``func``.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("app.commands.record",)
 
 
 def build_parser() -> argparse.ArgumentParser:
