@@ -39,7 +39,7 @@ from google.protobuf.message import DecodeError
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -351,6 +351,7 @@ class ChunkedMcapWriter:
         """One message. A message that would make the open chunk span ``chunk_duration_s`` of log
         time (or ``max_chunk_bytes``) ends that chunk first, so samples sharing one timestamp stay
         in one chunk; a chunk open that long on the wall clock ends right after the message."""
+        self._check_open()
         channel_id = self.channel(spec)
         if self._open_first_ns is not None and (
             log_time_ns - self._open_first_ns >= self._chunk_ns or self._open_bytes >= self._max_chunk_bytes
@@ -724,7 +725,7 @@ class _Scan:
 
     header: Header | None = None
     valid_end: int = 0
-    footer: bool = False
+    complete: bool = False  # the footer and the closing magic were read
     chunks: int = 0
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
@@ -760,7 +761,7 @@ class RecordingReader:
             self._summary = self._read_summary(f)
             if self._summary is None:
                 self._scan = self._scan_file(f)
-        if self._scan is not None and not self._scan.footer:
+        if self._scan is not None and not self._scan.complete:
             log.warning(
                 "recording_truncated",
                 path=str(self.path),
@@ -824,13 +825,13 @@ class RecordingReader:
                 record = next(records)
                 inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
             except StopIteration:
-                break  # the footer and the closing magic were read
+                break  # the footer and the closing magic were read: the file is complete
             except _UNREADABLE:
                 scan.valid_end = start
                 return scan
             self._note(scan, record, inner)
             scan.valid_end = f.tell()
-        scan.footer = True
+        scan.complete = True
         scan.valid_end = self._size
         return scan
 
@@ -844,8 +845,6 @@ class RecordingReader:
             scan.metadata.append(record)
         elif isinstance(record, Attachment):
             scan.attachments += 1
-        elif isinstance(record, Footer):
-            scan.footer = True
         for r in inner:
             if isinstance(r, Schema):
                 scan.schemas[r.id] = r
@@ -860,7 +859,7 @@ class RecordingReader:
 
     @property
     def truncated(self) -> bool:
-        return self._scan is not None and not self._scan.footer
+        return self._scan is not None and not self._scan.complete
 
     def info(self) -> RecordingInfo:
         if self._summary is not None:
@@ -880,7 +879,7 @@ class RecordingReader:
             start_s=_s(s.start_ns),
             end_s=_s(s.end_ns),
             chunks=s.chunks,
-            truncated=not s.footer,
+            truncated=not s.complete,
             unreadable_bytes=self._size - s.valid_end,
             metadata={m.name: dict(m.metadata) for m in s.metadata},
             library=s.header.library if s.header is not None else "",
@@ -1185,9 +1184,12 @@ def _json(path: Path, m: RawMessage) -> dict[str, Any]:
 
 
 def _intrinsics_from(cal: CameraCalibration, model_hint: str) -> Intrinsics:
+    """Back to librealsense terms. ``model_hint`` is the channel's first model: exact while the
+    model does not change; after a change the Foxglove name and the coefficients decide."""
     k = list(cal.K) if len(cal.K) == 9 else [0.0] * 9
     coeffs = tuple(float(c) for c in cal.D)
-    if model_hint and _FOXGLOVE_DISTORTION.get(model_hint, model_hint) == cal.distortion_model:
+    hint_fits = model_hint and _FOXGLOVE_DISTORTION.get(model_hint, model_hint) == cal.distortion_model
+    if hint_fits and not (model_hint == "none" and any(coeffs)):
         model = model_hint
     elif cal.distortion_model == "plumb_bob":
         model = "brown_conrady" if any(coeffs) else "none"

@@ -106,9 +106,12 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _status_line(info: RecordingInfo) -> str:
     if not info.truncated:
         return "complete"
+    lost = (
+        f"the last {info.unreadable_bytes} bytes are unreadable" if info.unreadable_bytes else "no bytes lost"
+    )
     return (
-        f"CUT SHORT: the file ends without its summary (the writer was stopped before closing it); "
-        f"readable up to its last complete chunk, the last {info.unreadable_bytes} bytes are unreadable"
+        "CUT SHORT: the file ends without its summary (the writer was stopped before closing it); "
+        f"everything up to its last complete chunk is readable, {lost}"
     )
 
 
