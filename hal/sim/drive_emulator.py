@@ -25,7 +25,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Self
 
 import can
 import canopen
@@ -596,7 +596,7 @@ class DriveEmulatorBus:
         self.stop()
         self._bus.shutdown()
 
-    def __enter__(self) -> DriveEmulatorBus:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
