@@ -101,7 +101,10 @@ def parse_span(text: str) -> LabelSpan:
     m = _SPAN.fullmatch(text)
     if m is None:
         raise LabelError(f"bad span {text!r}: expected START-END=ROOM, e.g. 00:00-00:41=dock or 12.5-30=dock")
-    start, end = parse_time(m["start"]), parse_time(m["end"])
+    try:
+        start, end = parse_time(m["start"]), parse_time(m["end"])
+    except LabelError as exc:
+        raise LabelError(f"bad span {text!r}: {exc}") from None
     if end <= start:
         raise LabelError(f"bad span {text!r}: the end ({m['end']}) must come after the start ({m['start']})")
     return LabelSpan(start, end, check_room_name(m["room"]))
@@ -143,7 +146,8 @@ def spans_from_labels(labels: Sequence[RoomLabel], start_s: float, end_s: float)
     ordered = sorted(labels, key=lambda label: label.timestamp)
     for i, label in enumerate(ordered):
         until = ordered[i + 1].timestamp if i + 1 < len(ordered) else end_s
-        a, b = label.timestamp - start_s, until - start_s
+        # Microseconds are plenty for a room boundary and keep 2.9 from reading as 2.9000000000000057.
+        a, b = round(label.timestamp - start_s, 6), round(until - start_s, 6)
         if label.room == UNLABELLED or b <= a:
             continue
         if spans and spans[-1].room == label.room and abs(spans[-1].end_s - a) < 1e-9:
