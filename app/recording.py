@@ -13,10 +13,12 @@ the summary and truncated ones with a linear scan that stops at the first unread
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import struct
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -24,7 +26,7 @@ from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Final
+from typing import IO, Any, Final, TypeVar, cast
 
 import cv2
 import numpy as np
@@ -214,6 +216,18 @@ class DurableState:
     end_ns: int | None  # latest log time on disk
 
 
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _locked(method: _F) -> _F:
+    @functools.wraps(method)
+    def wrapper(self: ChunkedMcapWriter, *args: Any, **kwargs: Any) -> Any:
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return cast(_F, wrapper)
+
+
 class ChunkedMcapWriter:
     """An MCAP writer that ends chunks by time and fsyncs each one: the crash-safe core.
 
@@ -260,6 +274,8 @@ class ChunkedMcapWriter:
         self._channel_ids: dict[str, int] = {}
         self._specs: dict[str, ChannelSpec] = {}
         self._closed = False
+        # One lock for the whole writer: camera and scanner threads may both write (RLock: add flushes).
+        self._lock = threading.RLock()
         # The chunk in progress.
         self._open_first_ns: int | None = None
         self._open_wall = 0.0
@@ -286,6 +302,7 @@ class ChunkedMcapWriter:
     def closed(self) -> bool:
         return self._closed
 
+    @_locked
     def close(self) -> None:
         """End the last chunk, write the summary and footer, fsync. Safe to call again."""
         if self._closed:
@@ -301,11 +318,13 @@ class ChunkedMcapWriter:
 
     # -- records
 
+    @_locked
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """A metadata record; written straight to the file, outside chunks."""
         self._check_open()
         self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
+    @_locked
     def add_attachment(self, attachment: Attachment) -> None:
         self._check_open()
         self._mcap.add_attachment(
@@ -316,6 +335,7 @@ class ChunkedMcapWriter:
             attachment.data,
         )
 
+    @_locked
     def channel(self, spec: ChannelSpec) -> int:
         """The channel id of ``spec.topic``, registering schema and channel the first time."""
         known = self._channel_ids.get(spec.topic)
@@ -339,6 +359,7 @@ class ChunkedMcapWriter:
         self._specs[spec.topic] = spec
         return channel_id
 
+    @_locked
     def add(
         self,
         spec: ChannelSpec,
@@ -373,6 +394,7 @@ class ChunkedMcapWriter:
         if self._wall_clock is not None and self._wall_clock() - self._open_wall >= self._chunk_duration_s:
             self.flush()  # samples arrive slower than their clock (or the sim runs slow): bound the loss
 
+    @_locked
     def flush(self) -> None:
         """End the chunk in progress, write it out and fsync: it now survives a crash."""
         self._check_open()
@@ -383,6 +405,7 @@ class ChunkedMcapWriter:
     # -- state
 
     @property
+    @_locked
     def durable(self) -> DurableState:
         return DurableState(self._durable_chunks, dict(self._durable_counts), self._durable_end_ns)
 
@@ -756,6 +779,7 @@ class RecordingReader:
             raise RecordingError(f"{self.path}: is a folder, not a recording")
         self._summary: Summary | None = None
         self._scan: _Scan | None = None
+        self._info: RecordingInfo | None = None
         with self._open() as f:
             self._check_header(f)
             self._summary = self._read_summary(f)
@@ -862,8 +886,16 @@ class RecordingReader:
         return self._scan is not None and not self._scan.complete
 
     def info(self) -> RecordingInfo:
-        if self._summary is not None:
-            return self._info_from_summary(self._summary)
+        """What the file held when it was opened (computed once)."""
+        if self._info is None:
+            self._info = (
+                self._info_from_summary(self._summary)
+                if self._summary is not None
+                else self._info_from_scan()
+            )
+        return self._info
+
+    def _info_from_scan(self) -> RecordingInfo:
         assert self._scan is not None
         s = self._scan
         channels = {
