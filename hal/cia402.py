@@ -627,6 +627,7 @@ class Cia402DriveBase:
             # Our own tolerant handlers: a short frame is counted, never an exception in the
             # receive thread (canopen's EMCY consumer would also keep every EMCY forever).
             self._network.unsubscribe(0x80 + drive.node_id, drive.node.emcy.on_emcy)
+            self._network.unsubscribe(0x700 + drive.node_id, drive.node.nmt.on_heartbeat)
             self._subscribe(0x80 + drive.node_id, drive.on_emcy)
             self._subscribe(0x700 + drive.node_id, drive.on_heartbeat)
         self._last_state = self._wheel_state(0.0)
