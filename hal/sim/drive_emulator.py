@@ -72,6 +72,7 @@ SDO_ABORT_VALUE_RANGE = 0x06090030
 _PDO_FUNCTIONS = frozenset({0x200, 0x300, 0x400, 0x500, 0x600})  # RPDO1-4 and SDO requests
 _QUICK_STOP_STAYS = frozenset({5, 6, 7, 8})  # 0x605A codes that stay in quick stop active
 DEFAULT_ACCELERATION_RAD_S2 = 20.0  # used until the client writes 0x6083
+_TIME_EPS = 1e-9  # simulated times are sums of float steps: 0.1 may arrive as 0.09999999
 
 
 class _EmulatedNode(canopen.LocalNode):
@@ -436,11 +437,14 @@ class DriveEmulator:
             self._next_heartbeat = None
             return
         period_s = period_ms / 1000.0
-        # (a next time far ahead means the caller's clock went back: send now and re-arm)
         due = self._next_heartbeat
-        if due is None or now >= due or due - now > period_s:
+        if due is not None and due - now > period_s:
+            due = None  # the caller's clock went back: start over
+        if due is None or now >= due - _TIME_EPS:
             self._send(0x700 + self.node_id, bytes([self.nmt_state]))
-            self._next_heartbeat = now + period_s
+            # Keep the cadence of the due times (steps need not divide the period), unless far behind.
+            on_time = due is not None and now - due < period_s
+            self._next_heartbeat = due + period_s if due is not None and on_time else now + period_s
 
     def _send_tpdos(self, now: float) -> None:
         for number, pdo_map in (self.node.tpdo.map or {}).items():
@@ -454,8 +458,8 @@ class DriveEmulator:
             inhibit_s = (pdo_map.inhibit_time or 0) / 10000.0
             event_s = (pdo_map.event_timer or 0) / 1000.0
             changed = data != state.last_data
-            timer_due = event_s > 0 and (since is None or since >= event_s)
-            if (changed or timer_due) and (since is None or since >= inhibit_s):
+            timer_due = event_s > 0 and (since is None or since >= event_s - _TIME_EPS)
+            if (changed or timer_due) and (since is None or since >= inhibit_s - _TIME_EPS):
                 self._send(pdo_map.cob_id, data)
                 state.last_tx = now
                 state.last_data = data
