@@ -336,7 +336,8 @@ def load_dictionary(eds: str, node_id: int, profile: DriveProfile) -> canopen.Ob
     # The EDS parser (configparser + int()) raises whatever the bad line provokes; each is the
     # same fact for the user: this file is not a usable EDS.
     except Exception as exc:
-        raise HalOpenError(f"drive EDS file {path} is corrupt: {type(exc).__name__}: {exc}") from exc
+        detail = " ".join(str(exc).split())  # configparser's messages span lines; ours is one
+        raise HalOpenError(f"drive EDS file {path} is corrupt: {type(exc).__name__}: {detail}") from exc
     check_dictionary(od, f"drive EDS file {path}", profile)
     return od
 
