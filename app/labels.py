@@ -169,6 +169,8 @@ def spans_from_boundaries(
     boundaries: Sequence[float], duration_s: float, names: Sequence[str] = ()
 ) -> list[LabelSpan]:
     """Boundaries (s from the start) -> spans covering the drive, named ``names`` or room-1, room-2..."""
+    if duration_s <= 0.0:
+        return []  # an empty drive has no rooms
     cuts = [0.0, *sorted(b for b in boundaries if 0.0 < b < duration_s), duration_s]
     count = len(cuts) - 1
     if names and len(names) != count:

@@ -223,7 +223,7 @@ def _propose(args: argparse.Namespace) -> int:
             f"  {i:>2}  {format_time(b.t_s):>8}  ({b.t_s:.1f} s)  confidence {b.confidence:.2f} ({_level(b)})"
         )
     verb = "written" if args.write_proposed is not None else "would write"
-    lines.append(f"spans ({verb}): " + " ".join(format_span(s) for s in spans))
+    lines.append(f"spans ({verb}): " + (" ".join(format_span(s) for s in spans) or "none"))
     if args.write_proposed is None:
         lines.append("write them with --write-proposed [NAME ...], or set corrected ones with --span")
     else:
