@@ -658,6 +658,8 @@ class Cia402DriveBase:
                     "reset communication (powered? node id? bitrate?)"
                 )
         for drive in self._drives:
+            # Already pre-operational after boot-up, unless the drive starts itself (0x1F80 bit 3).
+            self._nmt(drive, NMT_CMD_PRE_OPERATIONAL)
             _Configurator(drive, self.cfg, self._where, self._network, self._subscribe).run()
         for drive in self._drives:
             drive.rx.nmt_state = None  # the boot-up said pre-operational; wait for a fresh heartbeat
@@ -1011,6 +1013,8 @@ class _Configurator:
         ]
         if self.has(0x1400, 5):
             expected.append((0x1400, 5, self.rpdo_deadline_ms))
+        if self.has(0x1800, 3):
+            expected.append((0x1800, 3, TPDO_INHIBIT_100US))
         if self.has(0x1800, 5):
             expected.append((0x1800, 5, self.tpdo_event_ms))
         for index, subindex, value in expected:

@@ -319,6 +319,17 @@ def test_registry_opens_the_cia402_backend() -> None:
             drive.close()
 
 
+def test_a_bus_passed_in_is_used_and_left_open() -> None:
+    pair, cfg = make_rig()
+    with pair, can.Bus(interface="virtual", channel=cfg.channel) as bus:
+        with pair.serving():
+            drive = open_cia402(replace(cfg, channel="ignored-when-a-bus-is-given"), bus=bus, poll=True)
+        r = Rig(cfg, pair, drive)
+        assert r.enable().enabled
+        drive.close()
+        bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))  # still open
+
+
 def test_enables_both_drives(rig: Rig) -> None:
     state = rig.enable()
     assert state.fault == ""
