@@ -414,6 +414,7 @@ class _Drive:
         self.last_feedback: float | None = None
         self.last_heartbeat: float | None = None
         self.nmt_state: int | None = None
+        self.seen_operational = False
         self.velocity = 0.0
         self.position = 0.0
         self.power_state = DrivePowerState.UNKNOWN
@@ -487,6 +488,7 @@ class _Drive:
             self.last_heartbeat = now
             self.nmt_state = rx.nmt_state
             self.seen_heartbeat = rx.heartbeat_count
+            self.seen_operational |= self.nmt_state == NMT_OPERATIONAL
 
         silent = self._silence(now, cfg)
         previous = self.power_state
@@ -507,8 +509,11 @@ class _Drive:
             and not self.latched
         ):
             because = f" after EMCY 0x{rx.emcy_code:04X} {emcy_text(rx.emcy_code)}" if rx.emcy_code else ""
-            self.latched = f"left operation enabled on its own ({state.value}){because}"
-        self.reason = self._reason(silent)
+            self.latched = f"dropped out of operation enabled on its own ({state.value}){because}"
+        # A pre-operational heartbeat sent just before our NMT start may arrive after it: the NMT
+        # state counts once the drive was seen operational, or when it never starts.
+        nmt_settled = self.seen_operational or now - self.first_update > cfg.heartbeat_timeout_s
+        self.reason = self._reason(silent, nmt_settled)
 
     def _silence(self, now: float, cfg: DriveConfig) -> str:
         start = self.first_update if self.first_update is not None else now
@@ -520,7 +525,7 @@ class _Drive:
             return f"silent: no feedback PDO for {feedback_age:.2f} s (limit {cfg.feedback_timeout_s:.2f} s)"
         return ""
 
-    def _reason(self, silent: str) -> str:
+    def _reason(self, silent: str, nmt_settled: bool) -> str:
         parts: list[str] = []
         code = self.rx.emcy_code
         if silent:
@@ -529,7 +534,7 @@ class _Drive:
             if self.power_state in _FAULT_STATES:
                 cause = f"0x{code:04X} {emcy_text(code)}" if code else "no EMCY received"
                 parts.append(f"{self.power_state.value}: {cause}")
-            if self.nmt_state is not None and self.nmt_state != NMT_OPERATIONAL:
+            if nmt_settled and self.nmt_state is not None and self.nmt_state != NMT_OPERATIONAL:
                 parts.append(f"NMT {nmt_state_name(self.nmt_state)}")
             if self.last_feedback is not None and not voltage_enabled(self.rx.statusword):
                 parts.append("no DC-link voltage (statusword bit 4 clear)")
@@ -646,6 +651,12 @@ class Cia402DriveBase:
 
     def start(self) -> None:
         """NMT reset, SDO configuration, NMT start; HalOpenError naming the drive on any failure."""
+        try:
+            self._start()
+        except (can.CanError, OSError) as exc:
+            raise HalOpenError(f"CAN bus {self._where}: sending failed during start-up: {exc}") from exc
+
+    def _start(self) -> None:
         self._notifier = can.Notifier(self._bus, [self._listener], timeout=0.05)
         for drive in self._drives:
             drive.rx.booted.clear()

@@ -491,10 +491,18 @@ def test_a_drive_that_stops_on_its_own_is_latched_until_enable(rig: Rig) -> None
         other_master.send(can.Message(arbitration_id=0, data=[0x80, 1], is_extended_id=False))
         other_master.send(can.Message(arbitration_id=0, data=[0x01, 1], is_extended_id=False))
         state = rig.until(lambda s: s.fault != "")
-    assert "left operation enabled on its own" in state.fault
+    assert "dropped out of operation enabled on its own" in state.fault
     state = rig.run(0.3)
     assert "on its own" in state.fault  # latched: it does not clear by itself
     assert rig.enable().fault == ""
+
+
+def test_a_drive_put_pre_operational_is_a_fault(rig: Rig) -> None:
+    rig.enable()
+    with can.Bus(interface="virtual", channel=rig.cfg.channel) as other_master:
+        other_master.send(can.Message(arbitration_id=0, data=[0x80, 2], is_extended_id=False))
+        state = rig.until(lambda s: "NMT pre-operational" in s.fault, seconds=0.5)
+    assert state.fault.startswith("right drive (node 2): ")
 
 
 def test_malformed_frames_are_counted_not_fatal(rig: Rig) -> None:

@@ -214,7 +214,7 @@ def test_wheels_stop_when_rpdos_stop_the_process_hang_case() -> None:
             assert stopped_at - hung_at <= deadline + braking + 2 * DT
             assert pair.left.power_state is S.SWITCH_ON_DISABLED
             state = drive.update(t)  # the process wakes up: the client says what happened
-            assert "left drive (node 1): left operation enabled on its own" in state.fault
+            assert "left drive (node 1): dropped out of operation enabled on its own" in state.fault
             assert "0x8250 RPDO timeout" in state.fault
             assert state.left.fault_code == 0x8250
         finally:
