@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     m = with_config(sub.add_parser("demo", help="the demo: the hardware layer against its emulators"))
     m.add_argument("--duration", type=float, default=3.0)
     m.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
-    m.set_defaults(func=_cmd_demo)
+    m.set_defaults(func=_cmd_demo, quiet_logs=True)
 
     c = sub.add_parser("config", help="check a configuration file, or print the key reference")
     c.add_argument("action", choices=["check", "docs"])
