@@ -41,7 +41,8 @@ def _say(text: str) -> None:
 
 def _default_recording() -> Path | None:
     here = Path(__file__).resolve().parent.parent
-    for base in (here.parent / "shared" / "data", Path(os.environ.get("ROOMNAV_SHARED_DATA", "/nonexistent"))):
+    env = os.environ.get("ROOMNAV_SHARED_DATA")
+    for base in [here.parent / "shared" / "data", *([Path(env)] if env else [])]:
         bag = base / "realsense" / "single_depth_color_640x480.bag"
         if bag.is_file():
             return bag
@@ -114,23 +115,24 @@ def _run_drives_and_scanner(cfg: Config, duration_s: float, summary: dict[str, A
             )
             _say(
                 f"[scanner] S300 telegrams on {slave}: {scans} scans parsed, "
-                f"{reader.parser_stats.crc_errors} CRC errors, {reader.parser_stats.bytes_skipped} bytes skipped"
+                f"{reader.parser_stats.crc_errors} CRC errors, "
+                f"{reader.parser_stats.bytes_skipped} bytes skipped"
             )
             if box_at is not None and stopped_at is not None:
-                _say(f"[scanner] box in the protective field -> drives stopped {1e3 * (stopped_at - box_at):.0f} ms "
-                     "after it appeared (scan period 40 ms)")
+                stop_ms = 1e3 * (stopped_at - box_at)
+                _say(f"[scanner] box in the protective field -> stopped {stop_ms:.0f} ms after it appeared")
                 summary["stop_after_box_ms"] = round(1e3 * (stopped_at - box_at), 1)
             else:
                 _say("[scanner] the box never showed in the protective field")
                 ok = False
-            _say(f"[drives]  wheel feedback after stop: {feedback[0]:.2f} / {feedback[1]:.2f} rad/s (ramping down)")
+            _say(f"[drives]  wheel feedback at the end: {feedback[0]:.2f} / {feedback[1]:.2f} rad/s")
 
             emulators.left.inject_overcurrent()
             t_fault = time.monotonic()
             while not state.fault and time.monotonic() - t_fault < 1.0:
                 time.sleep(CYCLE_S)
                 state = drive.update(time.monotonic())
-            _say(f"[drives]  over-current injected on the left drive -> fault reported: {state.fault or 'NONE'}")
+            _say(f"[drives]  over-current injected on the left drive -> fault: {state.fault or 'NONE'}")
             summary["fault_reported"] = state.fault
             ok &= bool(state.fault)
             drive.fault_reset()
@@ -139,7 +141,7 @@ def _run_drives_and_scanner(cfg: Config, duration_s: float, summary: dict[str, A
                 drive.update(time.monotonic())
             drive.enable()
             state = _wait_enabled(drive, 2.0)
-            _say(f"[drives]  fault reset + enable -> operation enabled: {state.enabled}, fault: {state.fault or 'none'}")
+            _say(f"[drives]  reset + enable -> enabled: {state.enabled}, fault: {state.fault or 'none'}")
             summary["recovered"] = state.enabled and not state.fault
             ok &= state.enabled and not state.fault
             scanner.stop()
