@@ -307,7 +307,7 @@ class RealSenseCamera:
         if self._closed:
             raise HalIOError("RealSense camera is closed")
         if self._fatal is not None:
-            raise self._fatal
+            raise HalIOError(str(self._fatal))
         limit = self._cfg.timeout_s if timeout is None else timeout
         deadline = time.monotonic() + max(limit, 0.0)
         if not self._wait_recovery(deadline):
@@ -439,8 +439,9 @@ class RealSenseCamera:
     def _recover(self) -> None:
         try:
             self._source.recover(self._cancel)
-        except Exception as exc:  # reported by the next read, which starts the next attempt
+        except Exception as exc:  # surfaced by the next read, which starts the next attempt or gives up
             self._recovery_error = exc
+            log.warning("realsense_reset_failed", device=self._name(), error=str(exc), attempt=self._attempts)
         else:
             self._stats.reconnects += 1
 
@@ -590,11 +591,6 @@ class _PlaybackStream:
     """
 
     def __init__(self, rs: Any, path: Path, stream: Any, sequence: int) -> None:
-        self._ctx = rs.context()  # one context per stream: a context loads a file only once
-        try:
-            self.device = self._ctx.load_device(str(path))
-        except RuntimeError as exc:
-            raise HalOpenError(f"{path}: not a readable RealSense recording: {exc}") from None
         self._rs = rs
         self._sequence = sequence
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=QUEUE_DEPTH)
@@ -602,18 +598,32 @@ class _PlaybackStream:
         self._playing = threading.Event()
         self._ended = threading.Event()
         self._head: Any | None = None
+        self._sensor: Any | None = None
         self.samples: list[StreamSample] = []
+        self.profile: Any | None = None
+        self.profiles: list[Any] = []
+        self._ctx = rs.context()  # one context per stream: a context loads a file only once
+        try:
+            self.device = self._ctx.load_device(str(path))
+        except RuntimeError as exc:
+            raise HalOpenError(f"{path}: not a readable RealSense recording: {exc}") from None
+        try:
+            self._start(stream)
+        except RuntimeError as exc:  # a file whose header loads but whose streams do not
+            self.close()
+            raise HalOpenError(f"{path}: cannot play the recording: {exc}") from None
+
+    def _start(self, stream: Any) -> None:
         playback = self.device.as_playback()
         playback.set_real_time(False)  # every frame, as fast as we read
         playback.set_status_changed_callback(self._on_status)
         self.profiles = [p for s in self.device.query_sensors() for p in s.get_stream_profiles()]
         found = _find_stream(self.device, stream)
-        self._sensor = None
-        self.profile: Any | None = None
         if found is not None:
-            self._sensor, self.profile = found
-            self._sensor.open(self.profile)
-            self._sensor.start(self._on_frame)
+            sensor, self.profile = found
+            sensor.open(self.profile)
+            self._sensor = sensor
+            sensor.start(self._on_frame)
 
     # Both callbacks run on librealsense's reader thread: no logging there (it would register a
     # dummy Python thread), only queue and event operations, which release the GIL while waiting.
@@ -700,10 +710,14 @@ class _PlaybackSource:
         self._samples: list[StreamSample] = []
         self._color, self._depth = self._open_streams()
         self._depth_prev: Any | None = None
-        self.info = self._describe()
-        color_profile = self._color.profile
-        assert color_profile is not None  # _open_streams checked it
-        self.intrinsics = _to_intrinsics(color_profile.as_video_stream_profile().get_intrinsics())
+        try:
+            self.info = self._describe()
+            color_profile = self._color.profile
+            assert color_profile is not None  # _open_streams checked it
+            self.intrinsics = _to_intrinsics(color_profile.as_video_stream_profile().get_intrinsics())
+        except RuntimeError as exc:
+            self.close()
+            raise HalOpenError(f"{path}: the recording has no usable stream description: {exc}") from None
 
     def _open_streams(self) -> tuple[_PlaybackStream, _PlaybackStream | None]:
         rs = self._rs
