@@ -162,3 +162,52 @@ class SimRobot:
         self._pose = pose
         self.in_contact = False
         return True
+
+
+class WaypointFollower:
+    """Turn toward the next waypoint, then drive at it: a scripted driver on the true pose.
+
+    For tours (mapping drives, route tests), not for navigation: it turns in place when the
+    heading error is large, so the robot stays on the straight segments a Tour was checked on.
+    """
+
+    def __init__(
+        self,
+        points: list[tuple[float, float]] | tuple[tuple[float, float], ...],
+        params: RobotParams | None = None,
+        speed_m_s: float = 0.5,
+        turn_rad_s: float = 1.0,
+        reach_m: float = 0.12,
+    ) -> None:
+        self.points = list(points)
+        self.params = params or RobotParams()
+        self.speed = speed_m_s
+        self.turn = turn_rad_s
+        self.reach = reach_m
+        self.index = 0
+
+    @property
+    def done(self) -> bool:
+        return self.index >= len(self.points)
+
+    def twist(self, pose: Pose2D) -> tuple[float, float]:
+        """(forward m/s, ccw rad/s) toward the current waypoint; (0, 0) once all are reached."""
+        while not self.done:
+            tx, ty = self.points[self.index]
+            dist = math.hypot(tx - pose.x, ty - pose.y)
+            if dist > self.reach:
+                break
+            self.index += 1
+        if self.done:
+            return 0.0, 0.0
+        err = wrap_angle(math.atan2(ty - pose.y, tx - pose.x) - pose.yaw)
+        if abs(err) > 0.3:
+            return 0.0, math.copysign(min(self.turn, 2.0 * abs(err)), err)
+        return min(self.speed, 0.8 * dist + 0.08), 2.0 * err
+
+    def wheels(self, pose: Pose2D) -> tuple[float, float]:
+        """Left and right wheel speeds (rad/s) for the twist."""
+        v, w = self.twist(pose)
+        half = self.params.track_width_m / 2
+        r = self.params.wheel_radius_m
+        return (v - w * half) / r, (v + w * half) / r

@@ -94,6 +94,13 @@ class SimScene:
     geom_room: np.ndarray  # room index of every geom (-1 = none), for segmentation masks
     room_names: tuple[str, ...]
 
+    def geom_id(self, name: str) -> int:
+        """Geom id by name: ``poster:<name>``, ``pillar:<name>``, ``robot:body``."""
+        gid = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name))
+        if gid < 0:
+            raise KeyError(f"no geom {name!r} in the scene of {self.world.name!r}")
+        return gid
+
     def set_robot_pose(self, data: mujoco.MjData, pose: Pose2D) -> None:
         """Move the robot body and refresh the camera pose (mj_camlight after mj_kinematics)."""
         data.mocap_pos[self.mocap_id] = (pose.x, pose.y, 0.0)
@@ -179,7 +186,7 @@ class _Builder:
         self.spec = mujoco.MjSpec()
         self.spec.modelname = world.name
         self.n_tex = 0
-        self.geom_rooms: list[int] = []
+        self.geom_rooms: dict[str, int] = {}
         self.room_index = {r.name: i for i, r in enumerate(world.rooms)}
 
     def material(
@@ -203,11 +210,14 @@ class _Builder:
         """GROUP_WORLD for a part that cuts the scan plane, else GROUP_VISUAL."""
         return GROUP_WORLD if z0 <= self.scan_z <= z1 else GROUP_VISUAL
 
-    def geom(self, room: str | None, parent: mujoco.MjsBody | None = None, **kw: object) -> None:
+    def geom(
+        self, room: str | None, parent: mujoco.MjsBody | None = None, name: str = "", **kw: object
+    ) -> None:
         body = parent if parent is not None else self.spec.worldbody
         # named, because the compiler orders geoms by body, not by creation
-        body.add_geom(name=f"g{len(self.geom_rooms)}", contype=0, conaffinity=0, **kw)
-        self.geom_rooms.append(self.room_index.get(room, -1) if room else -1)
+        name = name or f"g{len(self.geom_rooms)}"
+        body.add_geom(name=name, contype=0, conaffinity=0, **kw)
+        self.geom_rooms[name] = self.room_index.get(room, -1) if room else -1
 
     # ------------------------------------------------------------------------------ parts
 
@@ -252,6 +262,7 @@ class _Builder:
             cx, cy = frame.point(p.along, POSTER_DEPTH_M / 2)
             self.geom(
                 p.room,
+                name=f"poster:{p.name}",
                 type=mujoco.mjtGeom.mjGEOM_BOX,
                 size=[pw / 2, ph / 2, POSTER_DEPTH_M / 2],
                 pos=[cx, cy, p.z],
@@ -416,7 +427,7 @@ class _Builder:
 
     def robot(self, cam: CameraSpec) -> None:
         body = self.spec.worldbody.add_body(name=ROBOT_BODY, mocap=True, pos=[0, 0, 0])
-        self.geom(None, body, type=mujoco.mjtGeom.mjGEOM_BOX,
+        self.geom(None, body, name="robot:body", type=mujoco.mjtGeom.mjGEOM_BOX,
                   size=[ROBOT_LENGTH_M / 2, ROBOT_WIDTH_M / 2, 0.15], pos=[0, 0, 0.15],
                   material=self.material(None, (0.9, 0.5, 0.1, 1)), group=GROUP_ROBOT)
         # MuJoCo cameras look along their -z with +y up: x = robot right (-y), y = up
@@ -455,6 +466,6 @@ def build_scene(world: World, camera: CameraSpec | None = None, lidar: LidarSpec
         robot_body_id=robot_id,
         mocap_id=int(model.body_mocapid[robot_id]),
         camera_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA),
-        geom_room=np.array([b.geom_rooms[int(model.geom(i).name[1:])] for i in range(model.ngeom)], np.int32),
+        geom_room=np.array([b.geom_rooms[model.geom(i).name] for i in range(model.ngeom)], np.int32),
         room_names=tuple(r.name for r in world.rooms),
     )

@@ -57,8 +57,8 @@ def derive_seed(*parts: object) -> int:
 
 
 def style_color(style: str) -> Color:
-    """The style's main colour, for plan views and legends."""
-    return PALETTES[style][0]
+    """The style's characteristic colour, for plan views and legends."""
+    return PALETTES[style][1 if style == "tiles" else 0]  # tiles are mostly white: use their cyan
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -105,7 +105,13 @@ def _text(img: UInt8Image, rng: np.random.Generator, x: int, y: int, px: float, 
     cv2.putText(img, code, (x, y), font, scale, color, thick, cv2.LINE_AA)
 
 
-def _decals(img: UInt8Image, rng: np.random.Generator, palette: tuple[Color, ...], per_m2: float) -> None:
+def _decals(
+    img: UInt8Image,
+    rng: np.random.Generator,
+    palette: tuple[Color, ...],
+    per_m2: float,
+    size_m: tuple[float, float] = (0.06, 0.35),
+) -> None:
     """Seeded unique marks (stains, strokes, stencils, stickers) so no patch repeats elsewhere."""
     h, w = img.shape[:2]
     n = max(1, int(per_m2 * (h * w) / PX_PER_M**2))
@@ -113,7 +119,7 @@ def _decals(img: UInt8Image, rng: np.random.Generator, palette: tuple[Color, ...
         kind = int(rng.integers(6))
         x, y = int(rng.integers(w)), int(rng.integers(h))
         col = _pick(rng, palette)
-        size = float(rng.uniform(0.06, 0.35)) * PX_PER_M
+        size = float(rng.uniform(*size_m)) * PX_PER_M
         if kind == 0:  # stencilled code
             _text(img, rng, x, y, size * 0.8, col)
         elif kind == 1:  # sticker: filled rectangle with a contrasting code
@@ -164,7 +170,7 @@ def _stripes(rng: np.random.Generator, h: int, w: int, pal: tuple[Color, ...]) -
     img = np.empty((h, w, 3), np.uint8)
     x = 0
     while x < w:
-        sw = int(PX_PER_M * rng.uniform(0.04, 0.45))
+        sw = int(PX_PER_M * rng.uniform(0.03, 0.3))
         img[:, x : x + sw] = _pick(rng, pal[:4])
         x += sw
     # a few diagonal bands break the vertical symmetry, so stripes do not alias along the wall
@@ -293,8 +299,15 @@ def wall_texture(style: str, seed: int, width_px: int, height_px: int) -> UInt8I
     """A unique wall surface of ``style`` (one of STYLES), HxWx3 RGB uint8, row 0 at the top."""
     if style not in _STYLE_FUNCS:
         raise ValueError(f"unknown texture style {style!r} (valid: {', '.join(STYLES)})")
-    rng = np.random.default_rng(seed)
-    img = _STYLE_FUNCS[style](rng, max(8, height_px), max(8, width_px), PALETTES[style])
+    pal = PALETTES[style]
+    img = np.ascontiguousarray(
+        _STYLE_FUNCS[style](np.random.default_rng(seed), max(8, height_px), max(8, width_px), pal)
+    )
+    # fine marks (3-9 cm): what the camera resolves when it faces a wall from a metre away. Own
+    # stream: draws of variable-length records from one stream resynchronise, so the same seed
+    # would otherwise give every style the same marks.
+    fine = np.random.default_rng([seed, len(style), STYLES.index(style)])
+    _decals(img, fine, (*pal, (15, 15, 15), (240, 240, 240)), per_m2=30, size_m=(0.03, 0.09))
     return np.ascontiguousarray(img[:height_px, :width_px])
 
 

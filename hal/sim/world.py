@@ -174,6 +174,21 @@ class StartPose:
 
 
 @dataclass(frozen=True)
+class Tour:
+    """A scripted drive: waypoints joined by straight segments, from the start pose ``start``.
+
+    Validated in the base scene: every segment keeps the robot's half width plus a margin clear
+    of everything, and every waypoint leaves room to turn in place. Mapping drives and route
+    tests follow tours with a simple waypoint follower.
+    """
+
+    name: str
+    start: str
+    points: tuple[tuple[float, float], ...]
+    description: str = ""
+
+
+@dataclass(frozen=True)
 class Move:
     """A variant's move of a box, pillar or shelf to ``at`` (and ``yaw_deg`` if given)."""
 
@@ -301,6 +316,7 @@ class World:
     boxes: tuple[Box, ...] = ()
     markings: tuple[Marking, ...] = ()
     starts: tuple[StartPose, ...] = ()
+    tours: tuple[Tour, ...] = ()
     variants: tuple[Variant, ...] = ()
     lighting: Lighting = field(default_factory=Lighting)
     description: str = ""
@@ -335,6 +351,13 @@ class World:
                 return s.pose
         valid = ", ".join(s.name for s in self.starts)
         raise WorldError(f"{self.name}: no start pose {name!r} (valid: {valid})")
+
+    def tour(self, name: str) -> Tour:
+        for t in self.tours:
+            if t.name == name:
+                return t
+        valid = ", ".join(t.name for t in self.tours) or "none"
+        raise WorldError(f"{self.name}: no tour {name!r} (valid: {valid})")
 
     def variant_names(self) -> tuple[str, ...]:
         return tuple(v.name for v in self.variants)
@@ -481,6 +504,18 @@ class World:
     def footprint_free(self, pose: Pose2D, length: float | None = None, width: float | None = None) -> bool:
         fp = footprint(pose) if length is None or width is None else footprint(pose, length, width)
         return self.room_at(pose.x, pose.y) is not None and self.collision(fp) is None
+
+    def probe_point(self, room: str, clearance: float = 0.6) -> tuple[float, float]:
+        """The free point nearest the room's centre (rings of 0.25 m): where to stand to look
+        around a room, for contact sheets and tests."""
+        r = self.room(room)
+        cx, cy = r.center
+        for radius in np.arange(0.0, max(r.rect[2] - r.rect[0], r.rect[3] - r.rect[1]), 0.25):
+            for a in np.linspace(0.0, 2 * math.pi, 16, endpoint=False):
+                x, y = cx + radius * math.cos(a), cy + radius * math.sin(a)
+                if self.room_at(x, y) == room and self.is_free(x, y, clearance):
+                    return float(x), float(y)
+        raise WorldError(f"{self.name}: room '{room}': no free point with {clearance} m clearance")
 
     def free_grid(self, resolution: float = 0.05, clearance: float = PASSAGE_RADIUS_M) -> FreeGrid:
         """Cells whose centre is at least ``clearance`` from every obstacle and inside a room."""
@@ -653,6 +688,9 @@ def validate_world(world: World, where: str | None = None) -> None:
                 raise WorldError(f"{w}: marking '{m.name}': end ({x:g}, {y:g}) is outside every room")
     for s in world.starts:
         _check_start(world, s, w)
+    if not world.variant:  # a variant's obstacles may cross a tour: the navigator's problem, not the file's
+        for t in world.tours:
+            _check_tour(world, t, w)
     blocked = world.blocked_doors()
     if blocked:
         raise WorldError(
@@ -673,6 +711,7 @@ def _check_names(world: World, w: str) -> None:
         [("room", world.rooms)],
         [("door", world.doors)],
         [("start", world.starts)],
+        [("tour", world.tours)],
         [("poster", world.posters), ("shelf", world.shelves), ("pillar", world.pillars), ("box", world.boxes),
          ("marking", world.markings)],
     ]
@@ -813,15 +852,43 @@ def _check_start(world: World, s: StartPose, w: str) -> None:
         raise WorldError(f"{where}: the robot's footprint at ({s.at[0]:g}, {s.at[1]:g}) is inside {hit.name}")
 
 
+TOUR_CLEARANCE_M = PASSAGE_RADIUS_M  # along segments: the robot drives aligned with them
+TURN_CLEARANCE_M = 0.4  # at waypoints the robot may turn in place: its circumscribed radius
+
+
+def _check_tour(world: World, t: Tour, w: str) -> None:
+    where = f"{w}: tour '{t.name}'"
+    try:
+        start = world.start(t.start)
+    except WorldError:
+        raise WorldError(f"{where}: no start pose {t.start!r}") from None
+    pts = [(start.x, start.y), *t.points]
+    for i, (x, y) in enumerate(pts):
+        if i > 0 and not world.is_free(x, y, TURN_CLEARANCE_M):
+            hit = world.collision(Circle(x, y, TURN_CLEARANCE_M))
+            what = hit.name if hit is not None else "the room's edge"
+            raise WorldError(f"{where}: waypoint {i} ({x:g}, {y:g}) has no room to turn in place: {what}")
+    for i in range(len(pts) - 1):
+        (x0, y0), (x1, y1) = pts[i], pts[i + 1]
+        n = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / 0.05))
+        for k in range(n + 1):
+            x, y = x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n
+            if not world.is_free(x, y, TOUR_CLEARANCE_M):
+                hit = world.collision(Circle(x, y, TOUR_CLEARANCE_M))
+                what = hit.name if hit is not None else "outside the rooms"
+                at = f"({x:.2f}, {y:.2f})"
+                raise WorldError(f"{where}: segment {i}->{i + 1} passes {at} too close to {what}")
+
+
 # ---------------------------------------------------------------------------------- loading
 
 _TABLES: dict[str, type] = {
     "rooms": Room, "doors": Door, "posters": Poster, "shelves": Shelf, "pillars": Pillar,
-    "boxes": Box, "markings": Marking, "starts": StartPose,
+    "boxes": Box, "markings": Marking, "starts": StartPose, "tours": Tour,
 }
 _KINDS: dict[type, str] = {
     Room: "room", Door: "door", Poster: "poster", Shelf: "shelf", Pillar: "pillar", Box: "box",
-    Marking: "marking", StartPose: "start", Move: "move",
+    Marking: "marking", StartPose: "start", Move: "move", Tour: "tour",
 }
 _WORLD_KEYS = ("name", "description", "wall_height", "wall_thickness", "door_height", "variant")
 
@@ -866,6 +933,11 @@ class _Parser:
                 if conv is int and any(not isinstance(v, int) for v in raw):
                     raise TypeError
                 return tuple(conv(v) for v in raw)
+            if t == "tuple[tuple[float, float], ...]":
+                if not isinstance(raw, list | tuple) or not raw:
+                    raise TypeError
+                pts = [self.value(where, key, p, "tuple[float, float]") for p in raw]
+                return tuple(pts)
             if t == "tuple[str, ...]":
                 if not isinstance(raw, list | tuple) or not all(isinstance(v, str) for v in raw):
                     raise TypeError
