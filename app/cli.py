@@ -46,7 +46,16 @@ def _cmd_diag(args: argparse.Namespace) -> int:
     checks = []
     for device in devices:
         module = importlib.import_module(f"app.diag.{device}")
-        checks += module.run(cfg, simulate=args.simulate, playback=args.playback, duration_s=args.duration)
+        extra = {}
+        if args.inject:
+            valid = tuple(getattr(module, "INJECTIONS", ()))
+            if not args.simulate or args.inject not in valid:
+                names = ", ".join(valid) or "none"
+                raise CliError(f"--inject for {device} needs --simulate and one of: {names}")
+            extra["inject"] = args.inject
+        checks += module.run(
+            cfg, simulate=args.simulate, playback=args.playback, duration_s=args.duration, **extra
+        )
     sys.stdout.write((render_json(checks) if args.json else render_table(checks)) + "\n")
     return EXIT_FAIL if failed(checks) else 0
 
@@ -100,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--playback", default=None, help="camera: check a .bag/.db3 recording, not a live camera")
     d.add_argument("--duration", type=float, default=2.0, help="seconds to measure rates over")
     d.add_argument("--json", action="store_true", help="machine-readable output")
+    d.add_argument("--inject", default=None, help="with --simulate: a fault to inject into the emulator")
     d.set_defaults(func=_cmd_diag, quiet_logs=True)
 
     b = with_config(sub.add_parser("bench", help="benchmarks (medians and p95 in this process)"))

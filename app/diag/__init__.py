@@ -55,8 +55,8 @@ def render_table(checks: list[Check]) -> str:
     headers = ("device", "check", "result", "value", "limit", "detail")
     rows = [(c.device, c.name, c.verdict.value, c.value, c.limit, c.detail) for c in checks]
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)]
-    line = "  ".join(h.upper().ljust(w) for h, w in zip(headers, widths, strict=True))
-    out = [line, "  ".join("-" * w for w in widths)]
+    line = "  ".join(h.upper().ljust(w) for h, w in zip(headers, widths, strict=True)).rstrip()
+    out = [line, "  ".join("-" * w for w in widths).rstrip()]
     out += ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     n_fail = sum(c.verdict is Verdict.FAIL for c in checks)
     n_warn = sum(c.verdict is Verdict.WARN for c in checks)

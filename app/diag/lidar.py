@@ -32,6 +32,12 @@ SKIP_WARN = 0.01  # fraction of bytes, beyond the first partial telegram
 SKIP_FAIL = 0.05
 GAP_WARN = 0.02  # lost scans per received scan
 LATENCY_PASS_S = 0.010  # emulator write -> scan, on a pty (no wire time)
+# `roomnav diag lidar --simulate --inject NAME`: faults a technician can provoke to see checks fail.
+INJECTIONS: dict[str, Corruption] = {
+    "bitflips": Corruption(bit_error_rate=2e-4),
+    "truncate": Corruption(truncate_rate=0.5),
+    "garbage": Corruption(garbage_rate=0.5, garbage_max_bytes=256),
+}
 
 
 @dataclass(slots=True)
@@ -60,6 +66,7 @@ def run(
     playback: str | None,
     duration_s: float,
     corruption: Corruption | None = None,
+    inject: str | None = None,
 ) -> list[Check]:
     """Measure the scanner link for ``duration_s``; ``playback`` is for the camera and ignored here.
 
@@ -67,6 +74,10 @@ def run(
     A port that cannot be opened raises ``HalOpenError`` (the CLI prints it as one line).
     """
     del playback
+    if inject is not None:
+        if not simulate or inject not in INJECTIONS:
+            raise ValueError(f"inject={inject!r}: needs simulate=True and one of {', '.join(INJECTIONS)}")
+        corruption = INJECTIONS[inject]
     lidar = cfg.lidar
     if simulate:
         with _simulated_scanner(cfg, corruption) as (port, emulator), _open_reader(port, cfg) as reader:
