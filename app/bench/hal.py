@@ -7,8 +7,8 @@ velocity feedback on python-can's virtual bus.
 
 from __future__ import annotations
 
-from app.bench import render
 from app.bench import can as can_bench
+from app.bench import render
 from app.bench import s300 as s300_bench
 from app.config import Config
 
