@@ -562,6 +562,7 @@ class S300Reader:
         clock: Callable[[], float] = time.monotonic,
         queue_size: int = 32,
         close_port: bool | None = None,
+        threaded: bool = True,
     ) -> None:
         if isinstance(port, str):
             self.port_name = port
@@ -571,7 +572,8 @@ class S300Reader:
             self.port_name = str(getattr(port, "port", None) or type(port).__name__)
             self._port = port
             self._close_port = False if close_port is None else close_port
-            self._port.timeout = POLL_S  # a blocking read would keep close() from ever joining
+            # A blocking read would keep close() from ever joining; unthreaded, never block at all.
+            self._port.timeout = POLL_S if threaded else 0
         self.timeout_s = timeout_s
         self._clock = clock
         self._parser = S300Parser(address=address, size_rule=size_rule, expected_beams=expected_beams)
@@ -585,10 +587,32 @@ class S300Reader:
         self._dropped = 0
         self._timeouts = 0
         self._io_errors = 0
-        self._thread = threading.Thread(target=self._run, name=f"s300-reader {self.port_name}", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        if threaded:
+            name = f"s300-reader {self.port_name}"
+            self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+            self._thread.start()
 
-    # -- the thread
+    # -- the thread, or polling in lock-step simulation
+
+    def poll(self) -> int:
+        """Unthreaded mode: parse what the port holds now; returns the number of scans it gave.
+
+        Lock-step simulation reads the scanner this way, so which scans a control cycle sees
+        depends only on simulated time, never on thread scheduling.
+        """
+        if self._thread is not None:
+            raise RuntimeError("poll() is for an unthreaded reader (threaded=False)")
+        before = self._parser.stats.telegrams_ok
+        try:
+            waiting = self._port.in_waiting
+            data = self._port.read(waiting) if waiting else b""
+        except Exception as exc:  # pyserial raises SerialException, OSError
+            self._fail(exc)
+            return 0
+        if data:
+            self._deliver(data, self._clock())
+        return self._parser.stats.telegrams_ok - before
 
     def _run(self) -> None:
         port = self._port
@@ -631,6 +655,9 @@ class S300Reader:
     def read(self, timeout: float | None = None) -> Scan:
         """The next scan not yet returned; HalTimeout after ``timeout`` s (None: ``timeout_s``)."""
         wait_s = self.timeout_s if timeout is None else timeout
+        if self._thread is None:
+            self.poll()
+            wait_s = 0.0  # simulated time does not pass while we wait: what is there is all there is
         deadline = time.monotonic() + wait_s
         with self._cond:
             while True:
@@ -672,7 +699,7 @@ class S300Reader:
 
     @property
     def running(self) -> bool:
-        return self._thread.is_alive()
+        return self._thread is not None and self._thread.is_alive()
 
     def close(self) -> None:
         """Stop the thread and close the port if the reader opened it; safe to call twice."""
@@ -682,7 +709,8 @@ class S300Reader:
             self._closed = True
             self._cond.notify_all()
         self._stop.set()
-        self._thread.join(timeout=1.0 + 10 * POLL_S)
+        if self._thread is not None:
+            self._thread.join(timeout=1.0 + 10 * POLL_S)
         if self._close_port:
             # Closing a port that already failed may fail again; there is nothing left to do then.
             with contextlib.suppress(Exception):

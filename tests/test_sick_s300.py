@@ -419,3 +419,21 @@ def test_open_s300_uses_the_config() -> None:
         assert reader.read(timeout=2.0).scan_number == 2  # address 7 is another scanner
         assert reader.timeout_s == 0.05
     port.close()
+
+
+def test_unthreaded_reader_polls_in_lock_step() -> None:
+    """Lock-step simulation: scans appear exactly when their bytes were written, no thread."""
+    port = serial.serial_for_url("loop://", timeout=0)
+    t = {"now": 0.0}
+    with S300Reader(port, threaded=False, clock=lambda: t["now"]) as reader:
+        assert not reader.running
+        with pytest.raises(HalTimeout):
+            reader.read()  # nothing written yet: at once, not after a wait
+        port.write(encode_telegram(np.full(541, 2.0), scan_number=7))
+        t["now"] = 0.04
+        scan = reader.read()
+        assert scan.scan_number == 7 and scan.timestamp == 0.04
+        port.write(encode_telegram(np.full(541, 1.0), scan_number=8)[:500])
+        with pytest.raises(HalTimeout):
+            reader.read()  # half a telegram is no scan
+    port.close()
