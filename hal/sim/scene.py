@@ -372,6 +372,8 @@ class _Builder:
                     if rng.random() < 0.8:  # some slots stay empty
                         slots.append(((x + bw / 2, 0.0, z + 0.1 + bh / 2), (bw / 2 - 0.01, bd / 2, bh / 2)))
                     x += bw
+            beams_z = [kick + i * level_h for i in range(s.levels)]
+            self._rack_labels(s.name, s.seed, (length, depth, kick), beams_z, room, body)
             self.mesh(f"uprights:{s.name}", uprights, room, body, self.material(None, (0.15, 0.3, 0.7, 1)),
                       GROUP_VISUAL)
             self.mesh(f"beams:{s.name}", beams, room, body, self.material(None, (0.95, 0.45, 0.05, 1)),
@@ -387,6 +389,38 @@ class _Builder:
                     boxes.box(c, half, [(f / 6, v0, (f + 1) / 6, v1) for f in range(6)])
                 self.mesh(f"boxes:{s.name}", boxes, room, body, self.material(np.ascontiguousarray(atlas)),
                           GROUP_VISUAL)
+
+    def _rack_labels(
+        self, name: str, seed: int, dims: tuple[float, float, float], levels: list[float],
+        room: str | None, body: mujoco.MjsBody,
+    ) -> None:
+        """Location labels on every beam face and hazard marks on the base: one atlas per rack,
+        because bare orange beams and a grey base give the matcher nothing at close range."""
+        length, depth, kick = dims
+        ppm = 256  # labels are small print
+        width = round(length * ppm)
+        rows: list[tuple[UInt8Image, float, float, float]] = []  # strip, side, z0, z1
+        for side in (-1.0, 1.0):
+            kick_seed = textures.derive_seed(seed, "kick", side)
+            strip = textures.rack_label_strip(kick_seed, width, round(kick * ppm), kick=True)
+            rows.append((strip, side, 0.0, kick))
+            for i, z in enumerate(levels):
+                beam_seed = textures.derive_seed(seed, "beam", i, side)
+                strip = textures.rack_label_strip(beam_seed, width, round(0.1 * ppm))
+                rows.append((strip, side, z, z + 0.1))
+        atlas = np.concatenate([r[0] for r in rows], axis=0)
+        total = atlas.shape[0]
+        mb = _MeshBuilder()
+        top = 0
+        for strip, side, z0, z1 in rows:
+            y = side * (depth / 2 + 0.003)
+            right = np.array([-side, 0.0, 0.0])  # the viewer's right, facing the rack from that side
+            half = right * length / 2
+            low, high = np.array([0.0, y, z0]), np.array([0.0, y, z1])
+            corners = [low - half, low + half, high + half, high - half]
+            mb.quad(corners, (0.0, top / total, 1.0, (top + strip.shape[0]) / total))
+            top += strip.shape[0]
+        self.mesh(f"labels:{name}", mb, room, body, self.material(np.ascontiguousarray(atlas)), GROUP_VISUAL)
 
     def pillars(self) -> None:
         for p in self.world.pillars:

@@ -448,3 +448,38 @@ def pillar_texture(seed: int, circumference_m: float, height_m: float) -> UInt8I
         _text(img, rng, x + 6, top - 22, 36, (20, 20, 20))
     _decals(img, rng, ((60, 60, 60), (200, 40, 30), (240, 240, 240)), per_m2=3)
     return np.ascontiguousarray(img)
+
+
+def rack_label_strip(seed: int, width_px: int, height_px: int, kick: bool = False) -> UInt8Image:
+    """A rack beam's face with bin-location labels (orange steel, white and yellow labels with
+    codes and bar codes), or, with ``kick``, the rack's base plate (grey, hazard chevrons, the
+    rack number)."""
+    rng = np.random.default_rng(seed)
+    h, w = max(8, height_px), max(8, width_px)
+    img = np.empty((h, w, 3), np.uint8)
+    if kick:
+        img[:] = (70, 70, 74)
+        step = h
+        for k in range(-h, w + h, 2 * step):
+            pts = np.array([[k, h], [k + step, h], [k + 2 * step, 0], [k + step, 0]])
+            cv2.fillPoly(img, [pts.astype(np.int32)], (235, 190, 20))
+        for _ in range(max(1, w // (3 * h))):
+            x = int(rng.integers(w))
+            cv2.rectangle(img, (x, h // 5), (x + int(2.2 * h), 4 * h // 5), (240, 240, 235), -1)
+            _text(img, rng, x + 4, 3 * h // 4 - 2, h * 0.45, (20, 20, 20))
+        return np.ascontiguousarray(img[:height_px, :width_px])
+    img[:] = (242, 115, 13)
+    x = int(rng.integers(0, h))
+    while x < w - h:
+        lw = int(h * rng.uniform(1.6, 3.0))
+        colour = (250, 250, 245) if rng.random() < 0.6 else (250, 220, 40)
+        cv2.rectangle(img, (x, 2), (x + lw, h - 3), colour, -1)
+        _text(img, rng, x + 2, h // 2 + 1, h * 0.35, (15, 15, 15))
+        bx = x + 2
+        while bx < x + lw - 2:  # bar code along the label's lower half
+            bw = int(rng.integers(1, 3))
+            if rng.random() < 0.5:
+                cv2.rectangle(img, (bx, h * 3 // 5), (bx + bw - 1, h - 5), (10, 10, 10), -1)
+            bx += bw
+        x += lw + int(h * rng.uniform(0.3, 2.5))
+    return np.ascontiguousarray(img[:height_px, :width_px])
