@@ -132,11 +132,17 @@ def plan_image(
         c.shape(Circle(pi.at[0], pi.at[1], pi.radius), _PILLAR)
     if route is not None and len(route) > 1:
         c.draw.line([c.px(x, y) for x, y in route], fill=_PATH, width=3, joint="curve")
-        for (xa, ya), (xb, yb) in itertools.pairwise(route):
-            if math.hypot(xb - xa, yb - ya) > 1.2:  # direction of travel, mid-segment
+        travelled, next_arrow = 0.0, 1.5
+        for (xa, ya), (xb, yb) in itertools.pairwise(route):  # direction of travel every 3.5 m
+            seg = math.hypot(xb - xa, yb - ya)
+            while seg > 0 and travelled + seg >= next_arrow:
+                f = (next_arrow - travelled) / seg
                 yaw = math.atan2(yb - ya, xb - xa)
-                tail = ((xa + xb) / 2 - 0.3 * math.cos(yaw), (ya + yb) / 2 - 0.3 * math.sin(yaw))
-                c.arrow(Pose2D(tail[0], tail[1], yaw), 0.6, _PATH, 3, head=0.5)
+                c.arrow(Pose2D(xa + f * (xb - xa), ya + f * (yb - ya), yaw), 0.5, _PATH, 3, head=0.6)
+                next_arrow += 3.5
+            travelled += seg
+        ex, ey = c.px(*route[-1])
+        c.draw.ellipse([ex - 7, ey - 7, ex + 7, ey + 7], outline=_PATH, width=3)
     for st in world.starts:
         c.arrow(st.pose, 0.6, _START, 2)
         x, y = c.px(*st.at)
@@ -226,6 +232,22 @@ def tour_route(world: World, name: str | None = None) -> list[tuple[float, float
     return [(start.x, start.y), *tour.points]
 
 
+def driven_tour(world: World, name: str | None = None, dt: float = 0.05) -> list[tuple[float, float]]:
+    """The true trajectory of the simulated robot driving a tour with the waypoint follower."""
+    from hal.sim.robot import SimRobot, WaypointFollower  # lazy: keeps plan drawing import-light
+
+    tour = world.tour(name) if name else world.tours[0]
+    robot = SimRobot(world, world.start(tour.start))
+    follower = WaypointFollower(tour.points, robot.params)
+    path = [(robot.pose.x, robot.pose.y)]
+    for _ in range(100_000):
+        if follower.done:
+            break
+        robot.step(dt, *follower.wheels(robot.pose))
+        path.append((robot.pose.x, robot.pose.y))
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     """Write <world>-plan.png and <world>-views.png for the shipped worlds into a folder."""
     args = sys.argv[1:] if argv is None else argv
@@ -233,9 +255,13 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for name in ("warehouse-4", "warehouse-8"):
         world = load_world(name)
-        route = tour_route(world) if world.tours else None
-        save_png(plan_image(world, route=route), out / f"{name}-plan.png")
-        save_png(contact_sheet(room_views(world)), out / f"{name}-views.png", colours=256)
+        route = driven_tour(world) if world.tours else None
+        title = f"{name}: simulated robot driving tour '{world.tours[0].name}'" if route else None
+        save_png(plan_image(world, route=route, title=title), out / f"{name}-plan.png")
+        thumb = (240, 180) if len(world.rooms) <= 4 else (200, 150)
+        save_png(contact_sheet(room_views(world), thumb), out / f"{name}-views.png", colours=192)
+    variant = load_world("warehouse-8", variant="obstacles")
+    save_png(plan_image(variant), out / "warehouse-8-obstacles-plan.png")
     return 0
 
 
