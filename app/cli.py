@@ -91,7 +91,7 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own sub-commands: each has ``register(subparsers)`` and sets ``func``.
-COMMAND_MODULES: tuple[str, ...] = ("app.commands.record",)
+COMMAND_MODULES: tuple[str, ...] = ("app.commands.record", "app.commands.map")
 
 
 def build_parser() -> argparse.ArgumentParser:
