@@ -685,6 +685,13 @@ class _PlaybackStream:
                 with contextlib.suppress(RuntimeError):  # the reader stopped it at end of file
                     step()
             self._sensor = None
+        # Drop every librealsense object now, while Python is alive: a playback device destroyed
+        # during interpreter shutdown calls our status callback into a dying interpreter (segfault
+        # at exit in about half the runs of a process that opened a recording and closed it early).
+        self.profile = None
+        self.profiles = []
+        self.device = None
+        self._ctx = None
 
 
 def _find_stream(device: Any, stream: Any) -> tuple[Any, Any] | None:
