@@ -161,9 +161,9 @@ def test_depth_is_z_depth_in_metres_and_zero_where_nothing_is_hit() -> None:
         d = 7.9 - 3.25  # east wall face minus the camera's x
         # a flat wall square to the optical axis has the same z-depth everywhere, not the ray length
         assert np.allclose(frame.depth[180:230, 160:480], d, atol=0.01)
-    with Simulator("warehouse-8", start="aisle") as sim:  # down the 24 m aisle: sky above the walls
-        sim.teleport(Pose2D(1.0, 7.5, 0.0))
-        far = sim.render((320, 240), depth=True)
+    hall = {"name": "hall", "rect": [0.0, 0.0, 30.0, 3.0], "style": "stripes", "seed": 2}
+    with Simulator(_room_world(rooms=[hall], starts=[{"name": "home", "at": [1.0, 1.5]}])) as sim:
+        far = sim.render((320, 240), depth=True)  # down a 30 m hall: nothing above the far walls
         assert far.depth is not None
         assert (far.depth[0, 130:190] == 0).all() and (far.color[0, 130:190] == 0).all()
         assert far.depth.max() > 20.0

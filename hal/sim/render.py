@@ -11,8 +11,10 @@ group 0 and excluding the robot's body, so the robot never sees itself.
 
 from __future__ import annotations
 
+import atexit
 import math
 import os
+import weakref
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
 
@@ -28,6 +30,16 @@ from hal.sim.scene import GROUP_RAY, GROUP_ROBOT, GROUP_WORLD, SimScene
 from hal.types import HalOpenError, Intrinsics, UInt8Image
 
 SIZES: tuple[tuple[int, int], ...] = ((320, 240), (640, 480))
+
+# GL contexts must be freed before the interpreter tears the GL library down: close any renderer
+# its owner forgot, at exit
+_LIVE: weakref.WeakSet[SceneRenderer] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    for renderer in list(_LIVE):
+        renderer.close()
 
 
 def intrinsics_for(width: int, height: int, fovy_deg: float) -> Intrinsics:
@@ -98,6 +110,7 @@ class SceneRenderer:
         near = model.vis.map.znear * model.stat.extent
         far = model.vis.map.zfar * model.stat.extent
         self._near, self._far = float(near), float(far)
+        _LIVE.add(self)
 
     def __enter__(self) -> SceneRenderer:
         return self

@@ -485,6 +485,8 @@ def build_scene(world: World, camera: CameraSpec | None = None, lidar: LidarSpec
     vis = b.spec.visual
     vis.global_.offwidth = 640
     vis.global_.offheight = 480
+    # no multisampling: 4x MSAA doubles llvmpipe's frame time and the matcher does not need it
+    vis.quality.offsamples = 0
     model = b.spec.compile()
     # near/far planes are fractions of the model extent: 2 cm near, far past the longest view
     x0, y0, x1, y1 = world.bounds
