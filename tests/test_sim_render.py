@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import ctypes.util
 import math
+import os
+import subprocess
+import sys
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -225,3 +230,35 @@ def test_lidar_sees_pillars_and_boxes_and_reports_max_range_for_no_return() -> N
         sim.teleport(Pose2D(3.0, 2.5, 0.0))
         r = sim.scan()
         assert r[270] == 3.0 and r[450] == pytest.approx(2.4, abs=0.01)  # 4.65 m ahead: no return
+
+
+def test_any_thread_may_render() -> None:
+    with Simulator(_room_world()) as sim:
+        first = sim.render().color
+        frames: list[np.ndarray] = []
+        threads = [threading.Thread(target=lambda: frames.append(sim.render().color)) for _ in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert len(frames) == 3 and all(np.array_equal(first, f) for f in frames)
+
+
+_PRINT_HASH = (
+    "import hashlib, sys; from hal.sim.simulator import Simulator\n"
+    "with Simulator('warehouse-4') as s:\n"
+    "    f = s.render((320, 240), depth=True)\n"
+    "    print(hashlib.sha1(f.color.tobytes() + f.depth.tobytes()).hexdigest())\n"
+)
+
+
+@pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="libOSMesa not installed")
+def test_egl_and_osmesa_render_the_same_bits() -> None:
+    hashes = []
+    for backend in ("egl", "osmesa"):
+        env = {**os.environ, "MUJOCO_GL": backend}
+        env.pop("PYOPENGL_PLATFORM", None)
+        out = subprocess.run([sys.executable, "-c", _PRINT_HASH], env=env, capture_output=True, text=True,
+                             timeout=120, check=True)
+        hashes.append(out.stdout.strip())
+    assert hashes[0] == hashes[1] and len(hashes[0]) == 40

@@ -12,11 +12,17 @@ group 0 and excluding the robot's body, so the robot never sees itself.
 from __future__ import annotations
 
 import atexit
+import ctypes.util
 import math
 import os
+import threading
 import weakref
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
+if "MUJOCO_GL" not in os.environ:  # before mujoco picks its GL backend: Mesa EGL, else OSMesa
+    os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
 
 from dataclasses import dataclass
 from types import TracebackType
@@ -58,14 +64,15 @@ class RenderedImage:
     depth: npt.NDArray[np.float32] | None  # z-depth in metres, 0 where nothing was hit
 
 
-def _gl_context(width: int, height: int) -> object:
+def _gl_context(width: int, height: int) -> Any:
     backend = os.environ.get("MUJOCO_GL", "egl")
     gl_cls = getattr(mujoco, "GLContext", None)
     if gl_cls is None:
         raise HalOpenError(f"MuJoCo has no offscreen GL backend for MUJOCO_GL={backend!r}; use egl or osmesa")
     try:
         ctx = gl_cls(width, height)
-        ctx.make_current()
+        with ctx.as_current():
+            pass
     except Exception as exc:  # the GL stacks raise anything from ImportError to their own errors
         hint = "libegl1 + libegl-mesa0" if backend == "egl" else "libosmesa6"
         other = "osmesa" if backend == "egl" else "egl"
@@ -77,26 +84,32 @@ def _gl_context(width: int, height: int) -> object:
 
 
 class SceneRenderer:
-    """Renders the robot's camera view of a scene. Use as a context manager, or call close()."""
+    """Renders the robot's camera view of a scene. Use as a context manager, or call close().
+
+    Any thread may render, one at a time: the GL context is made current for each call and
+    released after it (an EGL context current in one thread cannot be used by another).
+    """
 
     def __init__(self, scene: SimScene, max_size: tuple[int, int] = (640, 480)) -> None:
         self.scene = scene
         model = scene.model
         if max_size[0] > model.vis.global_.offwidth or max_size[1] > model.vis.global_.offheight:
             raise HalOpenError(f"render size {max_size} exceeds the model's offscreen buffer")
-        self._ctx: object | None = _gl_context(*max_size)
+        self._lock = threading.Lock()
+        self._ctx: Any = _gl_context(*max_size)
         self._mjr: mujoco.MjrContext | None = None
         try:
-            self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            with self._ctx.as_current():
+                self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+                mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr)
+                self._mjr.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         except mujoco.FatalError as exc:
-            self._ctx.free()  # type: ignore[attr-defined]
+            self._ctx.free()
             self._ctx = None
             raise HalOpenError(
                 f"MuJoCo could not render with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({exc}); "
                 "import hal.sim modules before mujoco, or set MUJOCO_GL=egl (or osmesa) yourself"
             ) from exc
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr)
-        self._mjr.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scn = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_SKYBOX, mujoco.mjtRndFlag.mjRND_HAZE):
@@ -122,18 +135,23 @@ class SceneRenderer:
 
     def close(self) -> None:
         """Free the GL resources (idempotent). MuJoCo needs this before the process exits."""
-        if self._mjr is not None:
-            self._make_current()
-            self._mjr.free()
+        with self._lock:
+            if self._mjr is not None and self._ctx is not None:
+                with self._ctx.as_current():
+                    self._mjr.free()
             self._mjr = None
-        if self._ctx is not None:
-            self._ctx.free()  # type: ignore[attr-defined]
-            self._ctx = None
+            if self._ctx is not None:
+                self._ctx.free()
+                self._ctx = None
 
-    def _make_current(self) -> None:
-        if self._ctx is None or self._mjr is None:
-            raise HalOpenError("renderer is closed")
-        self._ctx.make_current()  # type: ignore[attr-defined]
+    @contextmanager
+    def _current(self) -> Iterator[mujoco.MjrContext]:
+        """The render context, current in this thread for the duration (and then released)."""
+        with self._lock:
+            if self._ctx is None or self._mjr is None:
+                raise HalOpenError("renderer is closed")
+            with self._ctx.as_current():
+                yield self._mjr
 
     def _update(self, data: mujoco.MjData) -> None:
         mujoco.mjv_updateScene(
@@ -142,14 +160,14 @@ class SceneRenderer:
 
     def render(self, data: mujoco.MjData, size: tuple[int, int], depth: bool = False) -> RenderedImage:
         """Colour (HxWx3 uint8 RGB) and optionally z-depth (HxW float32 m) of the camera view."""
-        self._make_current()
         w, h = size
         rect = mujoco.MjrRect(0, 0, w, h)
-        self._update(data)
-        mujoco.mjr_render(rect, self._scn, self._mjr)
         rgb = np.empty((h, w, 3), np.uint8)
         zbuf = np.empty((h, w), np.float32) if depth else None
-        mujoco.mjr_readPixels(rgb, zbuf, rect, self._mjr)
+        with self._current() as mjr:
+            self._update(data)
+            mujoco.mjr_render(rect, self._scn, mjr)
+            mujoco.mjr_readPixels(rgb, zbuf, rect, mjr)
         color = np.ascontiguousarray(np.flipud(rgb))  # GL rows run bottom-up
         return RenderedImage(color, None if zbuf is None else self._metric_depth(np.flipud(zbuf)))
 
@@ -167,19 +185,19 @@ class SceneRenderer:
 
     def render_segmentation(self, data: mujoco.MjData, size: tuple[int, int]) -> npt.NDArray[np.int32]:
         """Geom id seen at every pixel (-1 = nothing): which room's surfaces are in view."""
-        self._make_current()
         w, h = size
         rect = mujoco.MjrRect(0, 0, w, h)
-        self._update(data)
-        flags = self._scn.flags.copy()
-        self._scn.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
-        self._scn.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
-        try:
-            mujoco.mjr_render(rect, self._scn, self._mjr)
-        finally:
-            np.copyto(self._scn.flags, flags)
         rgb = np.empty((h, w, 3), np.uint8)
-        mujoco.mjr_readPixels(rgb, None, rect, self._mjr)
+        with self._current() as mjr:
+            self._update(data)
+            flags = self._scn.flags.copy()
+            self._scn.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
+            self._scn.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+            try:
+                mujoco.mjr_render(rect, self._scn, mjr)
+            finally:
+                np.copyto(self._scn.flags, flags)
+            mujoco.mjr_readPixels(rgb, None, rect, mjr)
         rgb = np.flipud(rgb).astype(np.int64)
         segid = rgb[..., 0] + rgb[..., 1] * 256 + rgb[..., 2] * 65536  # segid + 1, 0 = background
         lut = np.full(self._scn.ngeom + 1, -1, np.int32)

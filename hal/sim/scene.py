@@ -23,11 +23,12 @@ room side, so the pattern runs on unbroken across doorways.
 
 from __future__ import annotations
 
+import ctypes.util
 import math
 import os
 
-# MuJoCo picks its GL backend when first imported: software EGL (Mesa) unless the user chose
-os.environ.setdefault("MUJOCO_GL", "egl")
+if "MUJOCO_GL" not in os.environ:  # before mujoco picks its GL backend: Mesa EGL, else OSMesa
+    os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
 
 from dataclasses import dataclass
 from functools import lru_cache

@@ -13,9 +13,11 @@ No CAN, no serial here: the "sim" HAL backends put the CiA-402 drive emulator in
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before the first mujoco import (see hal.sim.render)
+if "MUJOCO_GL" not in os.environ:  # before mujoco picks its GL backend: Mesa EGL, else OSMesa
+    os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
 
 from pathlib import Path
 from types import TracebackType
