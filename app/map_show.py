@@ -19,7 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
+import networkx as nx
 import numpy as np
+import numpy.typing as npt
 
 from app.topomap import MapError, MapImage, TopoMap, TransitEdge
 
@@ -97,7 +99,7 @@ def render_map(m: TopoMap, out_png: str | Path, *, title: str | None = None) -> 
     header_h = 118
     centres, graph_h = _layout(m)
     edges = list(m.edges)
-    table_h = 44 + len(edges) * _ROW_H if edges else 60
+    table_h = 52 + len(edges) * _ROW_H if edges else 60
     height = header_h + graph_h + table_h + _MARGIN
     canvas = image_mod.new("RGB", (_WIDTH, height), _PAPER)
     draw = draw_mod.Draw(canvas)
@@ -141,7 +143,7 @@ def _header(draw: ImageDraw.ImageDraw, m: TopoMap, fonts: _Fonts, name: str) -> 
     unreachable = m.unreachable_rooms()
     if unreachable:
         line = "NOT STRONGLY CONNECTED: " + "; ".join(m.connectivity())
-        draw.text((_MARGIN, 78), line, font=fonts.bold, fill=_BAD)
+        _wrapped(draw, (_MARGIN, 78), line, fonts.bold, _BAD)
     else:
         draw.text(
             (_MARGIN, 78),
@@ -163,19 +165,49 @@ def _layout(m: TopoMap) -> tuple[dict[str, tuple[float, float]], int]:
     odo = _odometry_layout(m)
     if odo is not None:
         return odo
-    n = len(rooms)
-    if n == 1:
-        return {rooms[0]: (_WIDTH / 2, 24 + _BOX_H / 2)}, _BOX_H + 60
-    # A circle wide enough that neighbouring boxes do not touch; an ellipse to use the width.
-    radius = max(_BOX_H * 0.8, (max(_BOX_W, _BOX_H) + 70) / (2 * math.sin(math.pi / n)))
-    ry = radius
-    rx = min(max(radius, radius * 1.6), _WIDTH / 2 - _MARGIN - _BOX_W / 2 - 10)
-    cy = 24 + ry + _BOX_H / 2
-    centres = {}
-    for i, r in enumerate(rooms):
-        a = -math.pi / 2 + 2 * math.pi * i / n
-        centres[r] = (_WIDTH / 2 + rx * math.cos(a), cy + ry * math.sin(a))
-    return centres, int(2 * ry + _BOX_H + 60)
+    if len(rooms) <= 3:
+        step = (_WIDTH - 2 * _MARGIN) / len(rooms)
+        row = {r: (_MARGIN + step * (i + 0.5), 24 + _BOX_H / 2) for i, r in enumerate(rooms)}
+        return row, _BOX_H + 60
+    # A force-directed layout (fixed seed: the same map, the same picture), then boxes pushed apart.
+    g: nx.Graph[str] = nx.Graph()
+    g.add_nodes_from(rooms)
+    g.add_edges_from(e.key for e in m.edges)
+    pos = nx.spring_layout(g, seed=7, iterations=300)
+    xy = np.array([pos[r] for r in rooms], dtype=np.float64)
+    height = float(np.clip(170 * len(rooms), 560, 1100))
+    return _fit_boxes(rooms, xy, height), int(height + _BOX_H + 60)
+
+
+def _fit_boxes(
+    rooms: Sequence[str], xy: npt.NDArray[np.float64], height: float
+) -> dict[str, tuple[float, float]]:
+    """Scale points into the panel and push overlapping boxes apart (with room for arrows)."""
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    span = np.where(hi - lo > 1e-9, hi - lo, 1.0)
+    width = _WIDTH - 2 * _MARGIN - _BOX_W - 40
+    pts = (xy - lo) / span * np.array([width, height])
+    gap_x, gap_y = _BOX_W + 120, _BOX_H + 90  # free space between boxes for arrows and badges
+    for _ in range(200):
+        moved = False
+        for i in range(len(pts)):
+            for j in range(i + 1, len(pts)):
+                d = pts[j] - pts[i]
+                ox, oy = gap_x - abs(d[0]), gap_y - abs(d[1])
+                if ox <= 0 or oy <= 0:
+                    continue
+                moved = True
+                if ox / gap_x < oy / gap_y:  # separate along the axis that needs less
+                    push = np.array([ox / 2 * (1 if d[0] >= 0 else -1), 0.0])
+                else:
+                    push = np.array([0.0, oy / 2 * (1 if d[1] >= 0 else -1)])
+                pts[i] -= push
+                pts[j] += push
+        np.clip(pts, [0.0, 0.0], [width, height], out=pts)
+        if not moved:
+            break
+    x0, y0 = _MARGIN + 20 + _BOX_W / 2, 24 + _BOX_H / 2
+    return {r: (x0 + float(p[0]), y0 + float(p[1])) for r, p in zip(rooms, pts, strict=True)}
 
 
 def _odometry_layout(m: TopoMap) -> tuple[dict[str, tuple[float, float]], int] | None:
@@ -218,9 +250,12 @@ def _box_at(centre: tuple[float, float], top: int) -> tuple[int, int, int, int]:
 
 
 def _thumb(image_mod: Any, rgb: np.ndarray, size: tuple[int, int]) -> Image.Image:
+    """The image scaled (up or down) to fit ``size``, aspect ratio kept."""
     img = image_mod.fromarray(np.ascontiguousarray(rgb))
-    img.thumbnail(size)  # keep the aspect ratio
-    return img
+    k = min(size[0] / img.width, size[1] / img.height)
+    return img.resize(
+        (max(1, round(img.width * k)), max(1, round(img.height * k))), image_mod.Resampling.LANCZOS
+    )
 
 
 def _room_box(
@@ -270,8 +305,10 @@ def _arrows(
         colour = colours[e.src]
         draw.line((p0, p1), fill=colour, width=4)
         _arrow_head(draw, p1, (ux, uy), colour)
-        t = 0.35
-        bx, by = p0[0] + (p1[0] - p0[0]) * t, p0[1] + (p1[1] - p0[1]) * t
+        # The badge sits beside the middle of its arrow, on the arrow's own side: a->b and b->a
+        # badges never overlap, however short the arrows.
+        mx, my = (p0[0] + p1[0]) / 2, (p0[1] + p1[1]) / 2
+        bx, by = mx - nx_ * 22, my - ny_ * 22
         label = badges[e.key]
         draw.ellipse((bx - 17, by - 17, bx + 17, by + 17), fill=_PAPER, outline=colour, width=3)
         draw.text((bx, by), label, font=fonts.bold, fill=_INK, anchor="mm")
@@ -321,19 +358,34 @@ def _edge_table(
             fill=_BAD,
         )
         return
-    unit = "distance (m)" if all(e.cost_m is not None for e in edges) else "time (s)"
-    draw.text(
-        (_MARGIN, top + 6),
+    _wrapped(
+        draw,
+        (_MARGIN, top + 4),
         "Transit sets (E1, E2... as on the arrows): the images the robot looks for to cross each edge, in "
         "the order it sees them. Frame colour = the room it was seen in; | = the door; under each image: "
-        f"its id and {unit} to the door.",
-        font=fonts.text,
-        fill=_INK,
+        "its id and how far before (-) or after (+) the door it was seen (m by odometry, else s).",
+        fonts.text,
+        _INK,
     )
-    y = top + 40
+    y = top + 48
     for e in edges:
         _edge_row(canvas, draw, m, e, y, colours, badges[e.key], fonts, image_mod)
         y += _ROW_H
+
+
+def _wrapped(
+    draw: ImageDraw.ImageDraw, xy: tuple[int, int], text: str, font: Any, fill: Colour, line_h: int = 20
+) -> int:
+    """Draw ``text`` wrapped at the page's right margin; returns the height used."""
+    lines: list[str] = []
+    for word in text.split():
+        if lines and draw.textlength(f"{lines[-1]} {word}", font=font) <= _WIDTH - _MARGIN - xy[0]:
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    for i, line in enumerate(lines):
+        draw.text((xy[0], xy[1] + i * line_h), line, font=font, fill=fill)
+    return len(lines) * line_h
 
 
 def _edge_row(

@@ -76,8 +76,9 @@ class MappingConfig:
     exemplar_period_s:    exemplar candidates are taken at most this often
     orb_features:         ORB keypoint budget (the matcher's setting)
     min_keypoints:        frames with fewer ORB keypoints are not distinctive
-    blur_ratio:           frames sharper than this fraction of the window's median sharpness only
-    min_sharpness:        ... and at least this variance of the Laplacian (gray 0-255)
+    blur_ratio:           a frame less sharp than this fraction of its neighbours' median is blurred
+    blur_window_s:        neighbours: same recording and room, within this many seconds
+    min_sharpness:        frames need at least this variance of the Laplacian (gray 0-255)
     duplicate_similarity: thumbnails correlating at least this much are near-duplicates
     score_width:          frames are scored decoded to about this width (JPEG reduced decoding)
     max_image_width:      stored images are shrunk to this width (None: the recorded size)
@@ -95,13 +96,14 @@ class MappingConfig:
     orb_features: int = 500
     min_keypoints: int = 30
     blur_ratio: float = 0.35
+    blur_window_s: float = 1.5
     min_sharpness: float = 10.0
     duplicate_similarity: float = 0.95
     score_width: int = 320
     max_image_width: int | None = None
 
     def __post_init__(self) -> None:
-        positive = ("approach_s", "exemplar_period_s", "score_width", "orb_features")
+        positive = ("approach_s", "exemplar_period_s", "score_width", "orb_features", "blur_window_s")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise MappingError(f"MappingConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -253,13 +255,32 @@ class Candidate:
         return self.ns / 1e9
 
 
-def _distinctiveness(c: Candidate, median_sharpness: float) -> float:
+def _distinctiveness(c: Candidate, ratio: float) -> float:
     # Keypoints are what the matcher uses; a frame softer than its neighbours is discounted.
-    return c.score.keypoints * min(1.0, c.score.sharpness / max(median_sharpness, 1e-9))
+    return c.score.keypoints * min(1.0, ratio)
 
 
 def _is_duplicate(c: Candidate, chosen: Sequence[Candidate], cfg: MappingConfig) -> bool:
     return any(c.score.similarity(x.score) >= cfg.duplicate_similarity for x in chosen)
+
+
+def sharpness_ratios(candidates: Sequence[Candidate], cfg: MappingConfig) -> dict[int, float]:
+    """Each frame's sharpness over the median of its neighbours: same recording, same room, within
+    ``blur_window_s``. Local, because rooms differ in texture (a plain wall is not a blurred
+    brick wall) while a bump or a fast turn blurs a few frames among sharp ones."""
+    groups: dict[tuple[str, str], list[Candidate]] = {}
+    for c in candidates:
+        groups.setdefault((c.recording, c.room), []).append(c)
+    ratios: dict[int, float] = {}
+    for members in groups.values():
+        members.sort(key=lambda c: c.ns)
+        times = [c.timestamp for c in members]
+        for c in members:
+            lo = bisect.bisect_left(times, c.timestamp - cfg.blur_window_s)
+            hi = bisect.bisect_right(times, c.timestamp + cfg.blur_window_s)
+            ref = statistics.median(x.score.sharpness for x in members[lo:hi])
+            ratios[id(c)] = c.score.sharpness / max(ref, 1e-9)
+    return ratios
 
 
 def select_frames(
@@ -267,34 +288,39 @@ def select_frames(
 ) -> list[Candidate]:
     """A few distinctive frames spread over the key range, in key order.
 
-    Frames blurred (below ``blur_ratio`` x the median sharpness, or ``min_sharpness``) or with
-    fewer than ``min_keypoints`` are out; the key range is cut into ``n_max`` equal bins and each
-    bin gives its most distinctive frame that is no near-duplicate of one already taken. When
-    fewer than ``n_min`` come out, the best remaining frames fill up (sharp ones first), so a
-    real crossing never ends with an empty transit set.
+    Out: blurred frames (sharpness below ``blur_ratio`` x that of their neighbours, or below
+    ``min_sharpness``) and frames with fewer than ``min_keypoints``. The key range is cut into
+    ``n_max`` equal bins; each bin gives its most distinctive frame that is no near-duplicate of
+    one already taken. When fewer than ``n_min`` come out, the best remaining frames fill up
+    (sharp ones first), so a real crossing never ends with an empty transit set.
     """
     if not candidates:
         return []
     ordered = sorted(candidates, key=lambda c: c.key)
-    median = statistics.median(c.score.sharpness for c in ordered)
-    floor = max(cfg.blur_ratio * median, cfg.min_sharpness)
-    sharp = [c for c in ordered if c.score.sharpness >= floor]
+    ratio = sharpness_ratios(ordered, cfg)
+
+    def rank(c: Candidate) -> float:
+        return -_distinctiveness(c, ratio[id(c)])
+
+    sharp = [c for c in ordered if ratio[id(c)] >= cfg.blur_ratio and c.score.sharpness >= cfg.min_sharpness]
     good = [c for c in sharp if c.score.keypoints >= cfg.min_keypoints]
-    chosen = _spread(good, n_max, median, cfg)
+    chosen = _spread(good, n_max, rank, cfg)
     for tier in (good, sharp, ordered):
         if len(chosen) >= n_min:
             break
-        for c in sorted(tier, key=lambda c: -_distinctiveness(c, median)):
+        for c in sorted(tier, key=rank):
             if len(chosen) >= n_min:
                 break
             if c not in chosen and not _is_duplicate(c, chosen, cfg):
                 chosen.append(c)
     if not chosen:
-        chosen = [max(ordered, key=lambda c: _distinctiveness(c, median))]
+        chosen = [min(ordered, key=rank)]
     return sorted(chosen, key=lambda c: c.key)
 
 
-def _spread(ordered: Sequence[Candidate], n: int, median: float, cfg: MappingConfig) -> list[Candidate]:
+def _spread(
+    ordered: Sequence[Candidate], n: int, rank: Callable[[Candidate], float], cfg: MappingConfig
+) -> list[Candidate]:
     if not ordered:
         return []
     lo, hi = ordered[0].key, ordered[-1].key
@@ -304,7 +330,7 @@ def _spread(ordered: Sequence[Candidate], n: int, median: float, cfg: MappingCon
         bins[min(int((c.key - lo) / width), n - 1)].append(c)
     chosen: list[Candidate] = []
     for members in bins:
-        for c in sorted(members, key=lambda c: -_distinctiveness(c, median)):
+        for c in sorted(members, key=rank):
             if not _is_duplicate(c, chosen, cfg):
                 chosen.append(c)
                 break
@@ -317,16 +343,19 @@ def _approach(c: Candidate, use_m: bool) -> float:
 
 
 def merge_selected(sets: Sequence[Sequence[Candidate]], n_max: int, cfg: MappingConfig) -> list[Candidate]:
-    """Pool the transit sets of several crossings of one edge: near-duplicates dropped (the more
-    distinctive kept), re-spread over the approach when more than ``n_max`` remain."""
+    """Pool the transit sets of several crossings of one edge: near-duplicates dropped (the one
+    with more keypoints kept), re-spread over the approach when more than ``n_max`` remain."""
     if len(sets) == 1:
         return list(sets[0])
     pooled = [c for s in sets for c in s]
     if not pooled:
         return []
-    median = statistics.median(c.score.sharpness for c in pooled)
+
+    def rank(c: Candidate) -> float:
+        return -float(c.score.keypoints)  # every pooled frame already passed the blur test
+
     kept: list[Candidate] = []
-    for c in sorted(pooled, key=lambda c: -_distinctiveness(c, median)):
+    for c in sorted(pooled, key=rank):
         if not _is_duplicate(c, kept, cfg):
             kept.append(c)
     use_m = all(c.approach_m is not None for c in kept)
@@ -334,7 +363,7 @@ def merge_selected(sets: Sequence[Sequence[Candidate]], n_max: int, cfg: Mapping
     rekeyed = [dataclasses.replace(c, key=_approach(c, use_m)) for c in kept]
     rekeyed.sort(key=lambda c: c.key)
     if len(rekeyed) > n_max:
-        rekeyed = sorted(_spread(rekeyed, n_max, median, cfg), key=lambda c: c.key)
+        rekeyed = sorted(_spread(rekeyed, n_max, rank, cfg), key=lambda c: c.key)
     return rekeyed
 
 

@@ -875,7 +875,9 @@ def save_map(
     are dropped.
     """
     out = Path(out)
-    problems = graph_problems(m.graph)
+    # A file name follows from its id; an in-memory map need not have set it.
+    files = {k: replace(v, file=f"{IMAGES_DIR}/{k}.png") for k, v in m.graph.images.items()}
+    problems = graph_problems(replace(m.graph, images=files))
     if problems:
         raise MapError(f"{out}: refusing to write an invalid map: {problems[0]}")
     if out.exists():

@@ -82,7 +82,9 @@ class World:
         if KINDS[room] == "tum":
             src = self.tum[int(s) % len(self.tum)]  # the TUM frames are ~1 s apart
             dx, dy = 3.0 * np.sin(7.0 * s), 3.0 * np.cos(5.0 * s)
-            return cv2.warpAffine(src, np.float32([[1, 0, dx], [0, 1, dy]]), (W, H), borderMode=cv2.BORDER_REFLECT)
+            return cv2.warpAffine(
+                src, np.float32([[1, 0, dx], [0, 1, dy]]), (W, H), borderMode=cv2.BORDER_REFLECT
+            )
         wall = self.walls[room]
         x = int(40 + 30.0 * s) % (wall.shape[1] - 400)  # the robot drives along the wall
         return cv2.resize(wall[20:280, x : x + 350], (W, H), interpolation=cv2.INTER_AREA)
@@ -127,7 +129,9 @@ def write_drive(
     rng = np.random.default_rng(seed)
     starts = np.cumsum([0.0] + [d for _, d in segments])
     n = int(starts[-1] * FPS)
-    drive = Drive(path, [(T0 + starts[i], segments[i - 1][0], segments[i][0]) for i in range(1, len(segments))])
+    drive = Drive(
+        path, [(T0 + starts[i], segments[i - 1][0], segments[i][0]) for i in range(1, len(segments))]
+    )
     frozen: np.ndarray | None = None
     with RecordingWriter(path, metadata={"clock": "sim"}, wall_clock=None) as w:
         for i in range(n):
@@ -280,7 +284,9 @@ def test_dithering_that_ends_in_the_other_room_is_one_crossing() -> None:
 # ---------------------------------------------------------------------------------- selection
 
 
-def _cand(key: float, keypoints: int = 300, sharpness: float = 500.0, thumb_seed: int | None = None) -> Candidate:
+def _cand(
+    key: float, keypoints: int = 300, sharpness: float = 500.0, thumb_seed: int | None = None
+) -> Candidate:
     rng = np.random.default_rng(int((key + 100.0) * 1000) if thumb_seed is None else thumb_seed)
     v = rng.normal(size=32 * 24).astype(np.float32)
     v /= np.linalg.norm(v)
@@ -306,6 +312,14 @@ def test_selection_rejects_blur_few_keypoints_and_duplicates() -> None:
     chosen = select_frames(cands + blurred + flat + twins, 8, 3, CFG)
     assert not any(c in blurred or c in flat for c in chosen)
     assert sum(c in twins for c in chosen) == 1  # the best of the burst, once
+
+
+def test_a_plain_room_is_not_mistaken_for_blur() -> None:
+    # Busy stripes before the door, a much smoother wall after it: sharpness is judged locally.
+    busy = [_cand(-3.0 + 0.2 * i, sharpness=2500.0) for i in range(15)]
+    plain = [replace(_cand(0.2 * i, sharpness=500.0), room="b") for i in range(6)]
+    chosen = select_frames(busy + plain, 8, 3, CFG)
+    assert any(c.room == "b" for c in chosen) and chosen[-1].key > 0.0
 
 
 def test_selection_fills_up_to_the_minimum_and_never_returns_nothing() -> None:
@@ -365,7 +379,9 @@ def test_crossings_merge_across_recordings_with_median_cost(built: TopoMap) -> N
     assert built.edge("aisle", "dock").crossing_costs_s[0] == pytest.approx(30.3 - 24.0, abs=0.01)
 
 
-def test_transit_sets_are_distinctive_and_in_approach_order(built: TopoMap, drives: tuple[Drive, Drive]) -> None:
+def test_transit_sets_are_distinctive_and_in_approach_order(
+    built: TopoMap, drives: tuple[Drive, Drive]
+) -> None:
     for e in built.edges:
         images = built.transit_set(e.src, e.dst)
         assert 3 <= len(images) <= 8, e
@@ -376,7 +392,10 @@ def test_transit_sets_are_distinctive_and_in_approach_order(built: TopoMap, driv
             times = [img.timestamp for img in images]
             assert times == sorted(times), e
         assert images[0].approach_s is not None and images[0].approach_s < 0.0  # seen before the door
-        assert all(img.room == e.src for img in images if img.approach_s is not None and img.approach_s < -0.5)
+        assert any(img.room == e.dst for img in images), e  # ... and through it
+        assert all(
+            img.room == e.src for img in images if img.approach_s is not None and img.approach_s < -0.5
+        )
         assert all(img.keypoints >= 30 for img in images)
     # Each crossing's frames came from its own window: before the door in src, after it in dst.
     for e in built.edges:
@@ -386,11 +405,15 @@ def test_transit_sets_are_distinctive_and_in_approach_order(built: TopoMap, driv
 
 def test_blurred_and_duplicate_frames_are_rejected(built: TopoMap, drives: tuple[Drive, Drive]) -> None:
     d1 = drives[0]
-    every = [img for e in built.edges for img in built.transit_set(e.src, e.dst) if img.recording == d1.path.name]
+    every = [
+        img for e in built.edges for img in built.transit_set(e.src, e.dst) if img.recording == d1.path.name
+    ]
     blurred = {round(t, 3) for t in d1.blurred}
     assert blurred and not [img.id for img in every if round(img.timestamp, 3) in blurred]
     assert d1.burst is not None
-    in_burst = [img for img in built.transit_set("dock", "storage") if d1.burst[0] <= img.timestamp < d1.burst[1]]
+    in_burst = [
+        img for img in built.transit_set("dock", "storage") if d1.burst[0] <= img.timestamp < d1.burst[1]
+    ]
     assert len(in_burst) <= 1
 
 
@@ -441,7 +464,7 @@ def test_unlabelled_recording_and_bad_inputs(tmp_path: Path, world: World) -> No
         build_graph([])
     with pytest.raises(MappingError, match="different file names"):
         build_graph([path, path])
-    with pytest.raises(MappingError, match="nothing.mcap"):
+    with pytest.raises(MappingError, match=r"nothing\.mcap"):
         build_graph([tmp_path / "nothing.mcap"])
 
 
