@@ -91,7 +91,7 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own sub-commands: each has ``register(subparsers)`` and sets ``func``.
-COMMAND_MODULES: tuple[str, ...] = ("app.commands.record", "app.commands.map")
+COMMAND_MODULES: tuple[str, ...] = ("app.commands.record", "app.commands.map", "app.commands.roomnet")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_diag, quiet_logs=True)
 
     b = with_config(sub.add_parser("bench", help="benchmarks (medians and p95 in this process)"))
-    b.add_argument("target", choices=["hal"])
+    b.add_argument("target", choices=["hal", "perception"])
     b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
     b.set_defaults(func=_cmd_bench, quiet_logs=True)
 

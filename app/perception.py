@@ -465,10 +465,13 @@ def resize_to(rgb: npt.NDArray[np.uint8], size_hw: tuple[int, int]) -> npt.NDArr
 
 def normalise(rgb: npt.NDArray[np.uint8], mean: Sequence[float], std: Sequence[float]) -> FloatArray:
     """HxWx3 uint8 RGB -> 1x3xHxW float32, (x/255 - mean) / std."""
-    x = rgb.astype(np.float32) * np.float32(1.0 / 255.0)
-    x -= np.asarray(mean, dtype=np.float32)
-    x /= np.asarray(std, dtype=np.float32)
-    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+    s = np.asarray(std, dtype=np.float32)
+    scale = (1.0 / (255.0 * s)).reshape(3, 1, 1)
+    offset = (np.asarray(mean, dtype=np.float32) / s).reshape(3, 1, 1)
+    x = rgb.transpose(2, 0, 1).astype(np.float32)  # planar first: one pass of float work after
+    x *= scale
+    x -= offset
+    return x[None]
 
 
 # ------------------------------------------------------------------------------------ runtime
@@ -671,18 +674,20 @@ class Perception:
         t2 = time.perf_counter()
         self.memory.add(frame.timestamp, feature)
         short, long, mask = self.memory.window()
-        probs = self.model.head(feature[None], short[None], long[None], mask[None])[0]
         t3 = time.perf_counter()
+        probs = self.model.head(feature[None], short[None], long[None], mask[None])[0]
+        t4 = time.perf_counter()
         belief = self.room_belief.update(probs)
         room = int(np.argmax(belief))
         c_t = self.consistency.update(room)
-        t4 = time.perf_counter()
+        t5 = time.perf_counter()
         timings = {
             "preprocess": (t1 - t0) * 1e3,
             "backbone": (t2 - t1) * 1e3,
-            "head": (t3 - t2) * 1e3,
-            "belief": (t4 - t3) * 1e3,
-            "total": (t4 - t0) * 1e3,
+            "memory": (t3 - t2) * 1e3,
+            "head": (t4 - t3) * 1e3,
+            "belief": (t5 - t4) * 1e3,
+            "total": (t5 - t0) * 1e3,
         }
         return RoomEstimate(
             timestamp=frame.timestamp,
