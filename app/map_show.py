@@ -136,7 +136,11 @@ def _header(draw: ImageDraw.ImageDraw, m: TopoMap, fonts: _Fonts, name: str) -> 
         (_MARGIN, 52),
         f"built {g.created or '?'} from {recs}; camera {cam.width}x{cam.height}"
         + (f", fx {cam.fx:.0f}" if cam.calibrated else ", NOT CALIBRATED")
-        + (f"; {len(g.history)} edits since" if g.history else ""),
+        + (
+            f"; edited since ({len(g.history)}x, last: {g.history[-1].split(' ', 1)[-1]})"
+            if g.history
+            else ""
+        ),
         font=fonts.text,
         fill=_GREY,
     )
@@ -280,7 +284,12 @@ def _room_box(
     draw.text(((x0 + x1) / 2, y1 - 22), stats, font=fonts.small, fill=_INK, anchor="mm")
     outs = len(m.neighbours(room))
     ins = sum(1 for e in m.edges if e.dst == room)
-    draw.text(((x0 + x1) / 2, y1 - 8), f"{ins} in, {outs} out", font=fonts.small, fill=_GREY, anchor="mm")
+    if room in m.unreachable_rooms():
+        draw.rectangle((x0 - 5, y0 - 5, x1 + 5, y1 + 5), outline=_BAD, width=3)
+        line, ink = f"{ins} in, {outs} out: UNREACHABLE", _BAD
+    else:
+        line, ink = f"{ins} in, {outs} out", _GREY
+    draw.text(((x0 + x1) / 2, y1 - 8), line, font=fonts.small, fill=ink, anchor="mm")
 
 
 def _arrows(

@@ -38,6 +38,7 @@ from app.topomap import (
     IMAGES_DIR,
     TRANSIT_CLASS,
     CameraModel,
+    MapError,
     MapImage,
     RecordingRef,
     Room,
@@ -535,6 +536,8 @@ def build_map(
     overwrite: bool = False,
 ) -> TopoMap:
     """Build the map of ``recordings`` and write it as the map directory ``out`` (atomically)."""
+    if Path(out).exists() and not overwrite:
+        raise MapError(f"{out}: already exists (use --force to replace it)")  # before minutes of work
     topo = build_graph(recordings, cfg)
     return save_map(topo, out, overwrite=overwrite, keep_roomnet=False)
 

@@ -30,7 +30,7 @@ from app.mapping import (
     select_frames,
 )
 from app.recording import RecordingWriter
-from app.topomap import TopoMap, load_map
+from app.topomap import MapError, TopoMap, load_map
 from hal.types import Frame, Intrinsics
 
 W, H = 320, 240
@@ -473,3 +473,5 @@ def test_one_room_drive_gives_one_room_and_no_edges(tmp_path: Path, world: World
     topo = build_map([drive.path], tmp_path / "one-map")
     assert topo.rooms == ["office"] and topo.edges == ()
     assert load_map(tmp_path / "one-map").unreachable_rooms() == []
+    with pytest.raises(MapError, match="one-map: already exists"):
+        build_map([drive.path], tmp_path / "one-map")  # refused before any work

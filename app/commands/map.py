@@ -135,13 +135,12 @@ def _cmd_build(args: argparse.Namespace) -> int:
     g = m.graph
     lines = [f"map written to {m.root}: {len(g.rooms)} rooms, {len(g.edges)} edges, {len(g.images)} images"]
     for r in g.rooms:
-        lines.append(
-            f"  room {r.name}: {len(r.exemplars)} exemplars, "
-            f"{r.stats.seconds:.1f} s in {r.stats.visits} visits"
-        )
+        visits = f"{r.stats.visits} visit" + ("s" if r.stats.visits != 1 else "")
+        lines.append(f"  room {r.name}: {len(r.exemplars)} exemplars, {r.stats.seconds:.1f} s in {visits}")
     for e in g.edges:
         cost = f"{e.cost_s:.1f} s" + (f", {e.cost_m:.1f} m" if e.cost_m is not None else "")
-        lines.append(f"  edge {e}: {len(e.transit)} transit images, {e.crossings} crossings, cost {cost}")
+        crossings = f"{e.crossings} crossing" + ("s" if e.crossings != 1 else "")
+        lines.append(f"  edge {e}: {len(e.transit)} transit images, {crossings}, cost {cost}")
     unreachable = m.connectivity()
     if unreachable:
         lines.append("WARNING: not strongly connected: " + "; ".join(unreachable))
