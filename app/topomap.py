@@ -1221,7 +1221,9 @@ def check_roomnet(root: Path, rooms: Sequence[str]) -> RoomNetCheck:
     if isinstance(hashes, dict):
         for name, digest in sorted(hashes.items()):
             path = folder / str(name)
-            if path.is_file() and sha256_hex(path.read_bytes()) != digest:
+            if not path.is_file():
+                problems.append(f"{path}: listed in meta.json hashes but missing")
+            elif sha256_hex(path.read_bytes()) != digest:
                 problems.append(f"{path}: sha256 does not match meta.json")
     return RoomNetCheck(True, missing, classes, problems)
 

@@ -155,13 +155,16 @@ def test_roomnet_class_list_and_hashes_are_checked(saved: TopoMap, tmp_path: Pat
     for f in ("backbone.onnx", "head.onnx"):
         (rn / f).write_bytes(f.encode())
     (rn / "meta.json").write_text(
-        json.dumps({"classes": ["dock", "aisle", "transit"], "hashes": {"head.onnx": "0" * 64}})
+        json.dumps(
+            {"classes": ["dock", "aisle", "transit"], "hashes": {"head.onnx": "0" * 64, "int8.onnx": ""}}
+        )
     )
     check = check_roomnet(root, saved.rooms)
     assert not check.ok
     assert "not in the map: aisle" in check.problems[0]
     assert "rooms RoomNet does not know: storage, packing, office" in check.problems[0]
     assert "head.onnx: sha256 does not match" in check.problems[1]
+    assert "int8.onnx: listed in meta.json hashes but missing" in check.problems[2]
     (rn / "meta.json").write_text("{not json")
     assert "unreadable JSON" in check_roomnet(root, saved.rooms).problems[0]
 
