@@ -19,6 +19,7 @@ the paper's configurations for ``roomnav bench perception`` (timing does not dep
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import os
@@ -78,16 +79,29 @@ class ExportError(ValueError):
 def export_backbone(backbone: Backbone, path: str | Path, input_size: tuple[int, int]) -> None:
     backbone.eval()
     dummy = torch.zeros(1, 3, *input_size)
-    torch.onnx.export(
-        backbone,
-        (dummy,),
-        str(path),
-        input_names=[BACKBONE_INPUT],
-        output_names=[BACKBONE_OUTPUT],
-        dynamic_axes={BACKBONE_INPUT: {0: "N"}, BACKBONE_OUTPUT: {0: "N"}},
-        opset_version=OPSET,
-        dynamo=False,  # the new exporter needs onnxscript (DESIGN: measured facts)
-    )
+    with _quiet_exporter():
+        torch.onnx.export(
+            backbone,
+            (dummy,),
+            str(path),
+            input_names=[BACKBONE_INPUT],
+            output_names=[BACKBONE_OUTPUT],
+            dynamic_axes={BACKBONE_INPUT: {0: "N"}, BACKBONE_OUTPUT: {0: "N"}},
+            opset_version=OPSET,
+            dynamo=False,  # the new exporter needs onnxscript (DESIGN: measured facts)
+        )
+
+
+@contextlib.contextmanager
+def _quiet_exporter() -> Iterator[None]:
+    """The TorchScript exporter's deprecation and tracer warnings say nothing about our graphs;
+    the parity check is what tells whether an export is right."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        # About variable-length sequences, which the head never has (parity runs batch 16).
+        warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
+        yield
 
 
 def export_head(head: RoomNetHead, path: str | Path, timing: MemoryTiming) -> None:
@@ -103,9 +117,7 @@ def export_head(head: RoomNetHead, path: str | Path, timing: MemoryTiming) -> No
     )
     # The exporter restores the training flag of the module it is given onto every submodule:
     # an eval-mode wrapper keeps the head in eval (dropout off) after the export.
-    with warnings.catch_warnings():
-        # A warning about variable-length sequences, which the head never has (parity runs batch 16).
-        warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
+    with _quiet_exporter():
         torch.onnx.export(
             RoomNetProbs(head).eval(),
             dummy,

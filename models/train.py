@@ -236,6 +236,7 @@ def train_backbone(
             sched.step()
             losses.append(loss.item())
             progress.update(loss=losses[-1])
+        _precise_batchnorm(backbone, images[idx])
         acc = _frame_accuracy(model, val_images[val_idx], val_labels[val_idx])
         history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "val_accuracy": acc})
         log.info("backbone_epoch", epoch=epoch + 1, loss=round(float(np.mean(losses)), 4), val_accuracy=acc)
@@ -245,6 +246,28 @@ def train_backbone(
     backbone.set_trainable(False)
     backbone.eval()
     return {"best_epoch": best[1], "val_accuracy": best[0], "history": history}
+
+
+@torch.no_grad()
+def _precise_batchnorm(backbone: Backbone, images: npt.NDArray[np.uint8], batch: int = 128) -> None:
+    """BatchNorm statistics as the plain average over the clean training frames.
+
+    The running averages lag the weights by ~1/momentum batches; a site has few batches per
+    epoch, so without this the held-out score of the first epochs measures stale statistics.
+    """
+    norms = [m for m in backbone.modules() if isinstance(m, nn.BatchNorm2d)]
+    if not norms:
+        return
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the pass
+    backbone.train()
+    for a in range(0, len(images), batch):
+        backbone(to_tensor(images[a : a + batch], IMAGENET_MEAN, IMAGENET_STD))
+    for m, momentum in zip(norms, momenta, strict=True):
+        m.momentum = momentum
+    backbone.eval()
 
 
 @torch.no_grad()
