@@ -1,0 +1,265 @@
+"""The simulated robot behind the real drivers: what the "sim" HAL backends talk to.
+
+A ``SimRig`` puts the device emulators between the real drivers and the MuJoCo world:
+
+    drive client (hal.cia402) --CAN frames, virtual bus--> DriveEmulatorPair --wheel rad/s--> robot
+    S300Reader (hal.sick_s300) <--S300 telegram bytes-- S300Emulator <--ray-cast ranges-- world
+    SimCamera (hal.types.Camera) <--MuJoCo render of the robot's camera-- world
+
+Lock-step (the default): nothing runs on its own. ``step()`` advances one physics dt: the drive
+emulators read the RPDOs the client sent, ramp and answer with TPDOs stamped at that simulated
+time; the robot moves with the emulated wheel speeds; every 40 ms of simulated time the scanner
+emulator writes one telegram into an in-process serial pipe that an unthreaded reader
+polls. Same seed and commands -> the same bytes on the bus and the serial line, the same
+trajectory and bit-identical frames.
+
+Real time (``realtime=True``, demonstrations): a thread steps the same way at wall-clock pace, the
+scanner writes onto a pty that a threaded reader reads, as on the robot.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from hal.cia402 import Cia402DriveBase
+from hal.config import CameraConfig, DriveConfig, LidarConfig
+from hal.sick_s300 import SCAN_PERIOD_S, S300Reader
+from hal.sim.clock import LockStepClock, RealTimeClock
+from hal.sim.drive_emulator import DriveEmulatorPair
+from hal.sim.geometry import Pose2D
+from hal.sim.robot import RobotParams
+from hal.sim.s300_emulator import S300Emulator, open_pty
+from hal.sim.serial_pipe import SerialPipe
+from hal.sim.simulator import DEFAULT_DT, Simulator
+from hal.sim.world import World
+from hal.types import DeviceStats, Frame, HalIOError, HalOpenError, Intrinsics
+
+_channels = itertools.count()
+
+
+class SimCamera:
+    """``hal.types.Camera`` over the simulator: each ``read`` renders the robot's view now."""
+
+    def __init__(self, rig: SimRig, cfg: CameraConfig) -> None:
+        self._rig = rig
+        self._size = (cfg.width, cfg.height)
+        self._depth = cfg.depth
+        self._stats = DeviceStats()
+        self._closed = False
+        self.dropout = False  # fault injection: no frames while set (a camera that stopped sending)
+        self.frozen: Frame | None = None  # fault injection: the same image over and over
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._rig.sim.intrinsics(self._size)
+
+    @property
+    def stats(self) -> DeviceStats:
+        return self._stats
+
+    def read(self, timeout: float | None = None) -> Frame:
+        from hal.types import HalTimeout
+
+        if self._closed:
+            raise HalIOError("sim camera is closed")
+        if self.dropout:
+            self._stats.timeouts += 1
+            raise HalTimeout(f"sim camera: no frame within {timeout or 1.0:.2f} s (dropout injected)")
+        if self.frozen is not None:
+            self._stats.samples += 1
+            return self.frozen
+        with self._rig.lock:
+            frame = self._rig.sim.render(self._size, depth=self._depth)
+        self._stats.samples += 1
+        return frame
+
+    def close(self) -> None:
+        self._closed = True
+
+
+class SimRig:
+    """The MuJoCo world with the drive and scanner emulators in front of it; see module docstring."""
+
+    def __init__(
+        self,
+        world: World | str | Path = "warehouse-4",
+        *,
+        variant: str | None = None,
+        start: str | Pose2D | None = None,
+        drive: DriveConfig | None = None,
+        lidar: LidarConfig | None = None,
+        realtime: bool = False,
+        dt: float = DEFAULT_DT,
+        robot: RobotParams | None = None,
+        seed: int = 0,
+    ) -> None:
+        drive_cfg = drive or DriveConfig()
+        self.lidar_cfg = lidar or LidarConfig()
+        self.realtime = realtime
+        self.lock = threading.RLock()  # one physics step, one render at a time
+        channel = f"roomnav-sim-{os.getpid()}-{next(_channels)}"
+        self.drive_cfg = replace(drive_cfg, backend="cia402", interface="virtual", channel=channel)
+        clock = RealTimeClock(dt) if realtime else LockStepClock(dt)
+        params = robot or RobotParams.from_drive_config(self.drive_cfg, seed=seed)
+        self.sim = Simulator(world, variant=variant, start=start, robot=params, clock=clock)
+        self._closers: list[Any] = [self.sim]
+        try:
+            self.drives = DriveEmulatorPair.from_config(self.drive_cfg)
+            self._closers.append(self.drives)
+            self._pty_master: int | None = None
+            self._scanner_port: Any
+            if realtime:
+                self._pty_master, self.scanner_path = open_pty()
+                self._scanner_port = self._pty_master
+            else:
+                self._loop = SerialPipe(name="sim-s300")
+                self._scanner_port = self._loop
+                self.scanner_path = "sim-s300 (in-process serial pipe)"
+            self.scanner = S300Emulator(
+                self._scanner_port, fields=self.lidar_cfg.fields, seed=seed, clock=self.sim.now
+            )
+            self._closers.append(self.scanner)
+        except BaseException:
+            self.close()
+            raise
+        self._next_scan_t = self.sim.now() + SCAN_PERIOD_S
+        self.steps = 0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self._closed = False
+
+    # ------------------------------------------------------------------ devices (the backends)
+
+    def open_drive(self) -> Cia402DriveBase:
+        """The real CiA-402 client on the rig's virtual channel (polling in lock-step)."""
+        client = self.drives.open_client(self.drive_cfg, poll=True)
+        self._closers.insert(0, client)
+        return client
+
+    def open_lidar(self) -> S300Reader:
+        """The real S300 reader on the rig's scanner port (unthreaded in lock-step)."""
+        if self.realtime:
+            reader = S300Reader(self.scanner_path, timeout_s=self.lidar_cfg.timeout_s)
+        else:
+            reader = S300Reader(
+                self._loop, threaded=False, clock=self.sim.now, timeout_s=self.lidar_cfg.timeout_s
+            )
+        self._closers.insert(0, reader)
+        return reader
+
+    def open_camera(self, cfg: CameraConfig) -> SimCamera:
+        camera = SimCamera(self, cfg)
+        self._closers.insert(0, camera)
+        return camera
+
+    # ----------------------------------------------------------------------------- stepping
+
+    def now(self) -> float:
+        return self.sim.now()
+
+    def step(self) -> float:
+        """One physics dt: emulators read the bus and ramp, the robot moves, the scanner sends."""
+        with self.lock:
+            t = self.sim.now()
+            self.drives.step(t, self.sim.dt)
+            left, right = self.drives.wheel_speeds()
+            now = self.sim.step(left, right)
+            if now + 1e-9 >= self._next_scan_t:
+                self.scanner.emit(self.sim.scan())
+                self._next_scan_t += SCAN_PERIOD_S
+            self.steps += 1
+            return now
+
+    def advance(self, seconds: float) -> float:
+        """Step until ``seconds`` of simulated time have passed (lock-step)."""
+        end = self.sim.now() + seconds - 1e-9
+        now = self.sim.now()
+        while now < end:
+            now = self.step()
+        return now
+
+    def start(self) -> None:
+        """Real-time mode: step on a thread at wall-clock pace until ``close``."""
+        if not self.realtime:
+            raise RuntimeError("start() is for a real-time rig; step() a lock-step one")
+        self._thread = threading.Thread(target=self._run, name="sim-rig", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self.step()
+        except BaseException as exc:  # surfaced by check(); the drives then go silent -> fault
+            self._error = exc
+
+    def check(self) -> None:
+        """Raise what stopped the real-time thread, if anything did."""
+        if self._error is not None:
+            raise HalIOError(f"simulator stopped: {self._error}") from self._error
+
+    @property
+    def pose(self) -> Pose2D:
+        return self.sim.pose
+
+    def room(self) -> str | None:
+        return self.sim.room()
+
+    def teleport(self, pose: Pose2D) -> None:
+        with self.lock:
+            self.sim.teleport(pose)
+
+    # ---------------------------------------------------------------------------- lifecycle
+
+    def close(self) -> None:
+        if getattr(self, "_closed", False):
+            return
+        self._closed = True
+        stop = getattr(self, "_stop", None)
+        if stop is not None:
+            stop.set()
+        thread = getattr(self, "_thread", None)
+        if thread is not None:
+            thread.join(timeout=2.0)
+        for closer in getattr(self, "_closers", []):
+            try:
+                closer.close()
+            except Exception:  # closing the rest matters more than one failed close
+                continue
+        loop = getattr(self, "_loop", None)
+        if loop is not None:
+            loop.close()
+
+    def __enter__(self) -> SimRig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def require_rig(context: dict[str, Any], what: str) -> SimRig:
+    rig = context.get("rig")
+    if not isinstance(rig, SimRig):
+        raise HalOpenError(
+            f"{what}.backend = 'sim' needs a running simulator (roomnav sim ..., roomnav demo); "
+            "none was given"
+        )
+    return rig
+
+
+def wait_until(rig: SimRig, predicate: Any, timeout_s: float) -> bool:
+    """Lock-step helper: step until ``predicate()`` holds or ``timeout_s`` simulated seconds pass."""
+    end = rig.now() + timeout_s
+    while rig.now() < end:
+        if predicate():
+            return True
+        rig.step()
+    return bool(predicate())
+
+
+__all__ = ["SimCamera", "SimRig", "require_rig", "wait_until"]
