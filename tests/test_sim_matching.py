@@ -148,12 +148,10 @@ def test_warehouse_4_different_rooms_do_not_match(w4_views: WorldViews) -> None:
     _check_cross(w4_views)
 
 
-@pytest.mark.slow
 def test_warehouse_8_same_wall_frames_match(w8_views: WorldViews) -> None:
     _check_same(w8_views)
 
 
-@pytest.mark.slow
 def test_warehouse_8_different_rooms_do_not_match(w8_views: WorldViews) -> None:
     _check_cross(w8_views)
     # the look-alike docks: same wall style, still told apart
