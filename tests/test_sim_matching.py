@@ -48,24 +48,21 @@ def _features(image: UInt8Image) -> Features:
 
 
 def inliers(a: Features, b: Features) -> int:
-    """ORB + Hamming brute force, Lowe ratio 0.75 both ways, mutual best, RANSAC homography 3 px."""
+    """ORB + Hamming brute force, Lowe ratio 0.75, one-to-one (best match per train keypoint),
+    RANSAC homography 3 px: the number of inliers."""
     (ka, da), (kb, db) = a, b
     if da is None or db is None or len(ka) < 8 or len(kb) < 8:
         return 0
-
-    def ratio(d1: np.ndarray, d2: np.ndarray) -> dict[int, int]:
-        out = {}
-        for m in _bf.knnMatch(d1, d2, k=2):
-            if len(m) == 2 and m[0].distance < 0.75 * m[1].distance:
-                out[m[0].queryIdx] = m[0].trainIdx
-        return out
-
-    ab, ba = ratio(da, db), ratio(db, da)
-    pairs = [(q, t) for q, t in ab.items() if ba.get(t) == q]  # one-to-one: no many-to-one collapse
-    if len(pairs) < 8:
+    best: dict[int, cv2.DMatch] = {}
+    for m in _bf.knnMatch(da, db, k=2):
+        if len(m) == 2 and m[0].distance < 0.75 * m[1].distance:
+            seen = best.get(m[0].trainIdx)
+            if seen is None or m[0].distance < seen.distance:  # no many-to-one collapse
+                best[m[0].trainIdx] = m[0]
+    if len(best) < 8:
         return 0
-    pa = np.float32([ka[q].pt for q, _ in pairs])
-    pb = np.float32([kb[t].pt for _, t in pairs])
+    pa = np.float32([ka[m.queryIdx].pt for m in best.values()])
+    pb = np.float32([kb[m.trainIdx].pt for m in best.values()])
     _, mask = cv2.findHomography(pa, pb, cv2.RANSAC, 3.0)
     return int(mask.sum()) if mask is not None else 0
 
