@@ -491,13 +491,17 @@ class RoomEstimate:
     timings: Mapping[str, float]
 
 
-def _session(path: Path, providers: Sequence[str], threads: int) -> Any:
+def open_session(path: Path, providers: Sequence[str] = ("CPUExecutionProvider",), threads: int = 2) -> Any:
+    """An onnxruntime session as the robot runs it; a file it cannot load is a PerceptionError naming it."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3  # onnxruntime's own warnings would go around our logger
+    # No busy-waiting after a run: with two sessions (backbone, head) on two cores, one session's
+    # spinning threads slow the other's next run, and would steal the safety thread's core.
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
     except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)
@@ -542,8 +546,8 @@ class RoomNetModel:
         for p in (self.backbone_path, self.head_path):
             if not p.is_file():
                 raise PerceptionError(f"{p}: missing (listed in {meta.path})")
-        self._backbone = _session(self.backbone_path, providers, threads)
-        self._head = _session(self.head_path, providers, threads)
+        self._backbone = open_session(self.backbone_path, providers, threads)
+        self._head = open_session(self.head_path, providers, threads)
         for p in (self.backbone_path, self.head_path):
             if sha256_file(p) != meta.files[p.name]:
                 raise PerceptionError(

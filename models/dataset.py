@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import cv2
 import numpy as np
@@ -37,6 +37,7 @@ log = get_logger(__name__)
 
 
 UInt8Images = npt.NDArray[np.uint8]
+SINGLE_FRAME_SHARE: Final = 0.2  # of the start-up (cut) windows: no history at all
 
 
 class DatasetError(ValueError):
@@ -250,7 +251,11 @@ def sample_windows(
         first = np.zeros_like(now)
         if rng is not None and partial_p > 0.0:
             cut = rng.random(now.size) < partial_p
-            start_t = d.timestamps[now] - rng.uniform(0.0, timing.horizon_s, size=now.size)
+            back = rng.uniform(0.0, timing.horizon_s, size=now.size)
+            # A fifth of the cut windows hold the current frame alone: the first frame after
+            # start-up, and a goal image (Perception.classify_image) look exactly like that.
+            back[rng.random(now.size) < SINGLE_FRAME_SHARE] = 0.0
+            start_t = d.timestamps[now] - back
             first = np.where(cut, np.searchsorted(d.timestamps, start_t, side="left"), 0)
             first = np.minimum(first, now).astype(np.int64)
         w = window_indices(d.timestamps, now, timing, first)

@@ -54,6 +54,7 @@ from app.perception import (
     MemoryTiming,
     PerceptionError,
     RoomNetModel,
+    open_session,
     read_map_graph,
     sha256_file,
 )
@@ -131,13 +132,7 @@ def export_head(head: RoomNetHead, path: str | Path, timing: MemoryTiming) -> No
 
 
 def _session(path: Path, threads: int) -> Any:
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    return open_session(path, threads=threads)  # the runtime's own settings, so timings match the robot's
 
 
 @torch.no_grad()

@@ -329,3 +329,20 @@ def test_training_is_deterministic_and_reports_the_ablations(tmp_path: Path) -> 
     assert torch.equal(
         ckpt.backbone.state_dict()["features.0.weight"], torch.from_numpy(wa["backbone/features.0.weight"])
     )
+
+
+def test_frozen_vgg16_trains_the_heads_only(tmp_path: Path) -> None:
+    from models.train import load_checkpoint, train
+
+    torch.manual_seed(3)
+    weights = tmp_path / "vgg16-397923af.pth"
+    torch.save(_torchvision_layout(VGG16Backbone().features), weights)
+    site, recs = make_site(tmp_path, drives=2, seconds=3.0)
+    cfg = tiny_config(backbone="vgg16", backbone_weights=str(weights), input_size=(32, 48), head_epochs=1)
+    result = train(site, recs, cfg, out_dir=tmp_path / "run")
+    assert result.report["backbone"]["trained"] is False and result.report["backbone"]["stage1"] is None
+    assert result.report["backbone"]["feature_dim"] == 512
+    saved = torch.load(weights, weights_only=True)
+    ckpt = load_checkpoint(tmp_path / "run")
+    for k, v in ckpt.backbone.state_dict().items():  # frozen, as in the paper: the file's weights
+        assert torch.equal(v, saved[k]), k

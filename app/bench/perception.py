@@ -37,7 +37,9 @@ BENCH_MAP_ENV: Final = "ROOMNAV_BENCH_MAP"
 def _bench_set(folder: Path) -> dict[str, Path]:
     cmd = [sys.executable, "-m", "models.export", "bench-set", str(folder)]
     try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+        # From the folder holding the app and models packages (the checkout, or site-packages).
+        root = Path(__file__).resolve().parents[2]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False, cwd=root)
     except (OSError, subprocess.TimeoutExpired) as exc:
         raise CliError(f"bench perception: cannot build the bench models: {exc}") from None
     if done.returncode != 0:

@@ -289,7 +289,10 @@ def _cmd_eval_rooms(args: argparse.Namespace) -> int:
         perception = Perception.load(args.map, threads=args.threads, precision=args.precision)
     except PerceptionError as exc:
         raise CliError(str(exc)) from exc
-    result = evaluate_recordings(perception, args.recordings)
+    try:
+        result = evaluate_recordings(perception, args.recordings)
+    except PerceptionError as exc:  # e.g. a recording whose frame times go backwards
+        raise CliError(str(exc)) from exc
     result["seconds"] = round(time.perf_counter() - t0, 2)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
