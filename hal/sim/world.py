@@ -1,10 +1,11 @@
 """The simulated world: rooms, doorways, wall styles, posters, props, start poses, variants.
 
 A world is a TOML (or JSON) file, documented in docs/world-format.md. This module holds the file
-model as frozen dataclasses, loads and saves it (load -> save -> load gives an equal object),
-validates it (every error is a WorldError that names the file and the element), and answers the
-questions mapping and test code ask: which room is this point in, which doors connect which
-rooms, is this place free for the robot.
+model as frozen dataclasses and answers the questions mapping and test code ask: which room is
+this point in, which doors connect which rooms, is this place free for the robot. Validation
+(every error a WorldError naming the file and the element) is in hal.sim.world_check, loading
+and saving (load -> save -> load gives an equal object) in hal.sim.world_io; both are
+re-exported here.
 
 Walls are derived, not written: every room edge is a wall; where two rooms touch the edge is a
 shared wall, and a door is a gap in a shared wall. Each room owns the inner half of its walls, so
@@ -14,10 +15,8 @@ the two faces of a shared wall carry the two rooms' own textures.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -37,13 +36,12 @@ from hal.sim.geometry import (
     footprint,
     overlaps,
 )
-from hal.sim.textures import STYLES
 from hal.types import HalConfigError
 
 WORLDS_DIR = Path(__file__).with_name("worlds")
 SIDES = ("north", "south", "east", "west")
 _TOL = 1e-6
-_MIN_DOOR_WIDTH_M = 0.8
+MIN_DOOR_WIDTH_M = 0.8
 
 
 class WorldError(HalConfigError):
@@ -387,7 +385,7 @@ class World:
         """Doors with the rooms they join (the true room adjacency). Assumes a valid world."""
         out = []
         for d in self.doors:
-            hits = _rooms_on_line(self, d.at)
+            hits = rooms_on_line(self, d.at)
             if len(hits) != 2:
                 continue
             (ra, sa), (rb, _) = sorted(hits)
@@ -426,7 +424,7 @@ class World:
         frame = self.side_frame(room, side)
         gaps = []
         for d in self.doors:
-            for r, s in _rooms_on_line(self, d.at):
+            for r, s in rooms_on_line(self, d.at):
                 if r == room and s == side:
                     c = frame.s_of(*d.at)
                     gaps.append((c - d.width / 2, c + d.width / 2, d.name))
@@ -574,8 +572,10 @@ class World:
             raise WorldError(f"{self.name}: variant {self.variant!r} is already applied")
         for v in self.variants:
             if v.name == name:
+                from hal.sim.world_check import validate_world  # the checks need the whole model
+
                 where = f"{self.name}: variant '{name}'"
-                world = _apply_variant(self, v, where)
+                world = apply_variant(self, v, where)
                 validate_world(world, where)
                 return world
         valid = ", ".join(self.variant_names()) or "none"
@@ -607,7 +607,7 @@ def poster_rect(world: World, p: Poster) -> Rect:
     return Rect(cx, cy, depth / 2, p.size[0] / 2)
 
 
-def _rooms_on_line(world: World, at: tuple[float, float]) -> list[tuple[str, str]]:
+def rooms_on_line(world: World, at: tuple[float, float]) -> list[tuple[str, str]]:
     """(room, side) pairs whose edge line passes through ``at`` (within the edge's extent)."""
     x, y = at
     hits = []
@@ -626,7 +626,7 @@ def _rooms_on_line(world: World, at: tuple[float, float]) -> list[tuple[str, str
     return hits
 
 
-def _apply_variant(world: World, v: Variant, where: str) -> World:
+def apply_variant(world: World, v: Variant, where: str) -> World:
     movable = {b.name for b in world.boxes} | {p.name for p in world.pillars}
     movable |= {s.name for s in world.shelves}
     removable = movable | {p.name for p in world.posters} | {m.name for m in world.markings}
@@ -671,472 +671,22 @@ def _apply_variant(world: World, v: Variant, where: str) -> World:
     )
 
 
-# -------------------------------------------------------------------------------- validation
+# Re-exported so that ``hal.sim.world`` is the one import for world files; imported last because
+# both modules build on the classes above.
+from hal.sim.world_check import validate_world  # noqa: E402
+from hal.sim.world_io import (  # noqa: E402
+    dumps_toml,
+    load_world,
+    parse_world,
+    save_world,
+    shipped_worlds,
+    world_path,
+    world_to_dict,
+)
 
-
-def validate_world(world: World, where: str | None = None) -> None:
-    """Raise WorldError naming the element for anything impossible in ``world``."""
-    w = where or world.name
-    _check_names(world, w)
-    _check_rooms(world, w)
-    _check_doors(world, w)
-    _check_posters(world, w)
-    _check_props(world, w)
-    for m in world.markings:
-        for x, y in (m.start, m.end):
-            if world.room_at(x, y) is None:
-                raise WorldError(f"{w}: marking '{m.name}': end ({x:g}, {y:g}) is outside every room")
-    for s in world.starts:
-        _check_start(world, s, w)
-    if not world.variant:  # a variant's obstacles may cross a tour: the navigator's problem, not the file's
-        for t in world.tours:
-            _check_tour(world, t, w)
-    blocked = world.blocked_doors()
-    if blocked:
-        raise WorldError(
-            f"{w}: door '{blocked[0]}': blocked, the robot cannot pass "
-            f"(needs a clear passage {2 * PASSAGE_RADIUS_M:.2f} m wide connecting both rooms)"
-        )
-    for v in world.variants if not world.variant else ():
-        vw = f"{w}: variant '{v.name}'"
-        if v.light_scale <= 0:
-            raise WorldError(f"{vw}: light_scale must be > 0")
-        validate_world(_apply_variant(world, v, vw), vw)
-
-
-def _check_names(world: World, w: str) -> None:
-    # rooms, doors and starts each have their own names; posters and props share one namespace
-    # because variants refer to them by name
-    groups: list[list[tuple[str, Iterable[Any]]]] = [
-        [("room", world.rooms)],
-        [("door", world.doors)],
-        [("start", world.starts)],
-        [("tour", world.tours)],
-        [("poster", world.posters), ("shelf", world.shelves), ("pillar", world.pillars), ("box", world.boxes),
-         ("marking", world.markings)],
-    ]
-    for group in groups:
-        seen: dict[str, str] = {}
-        for kind, items in group:
-            for item in items:
-                if not item.name:
-                    raise WorldError(f"{w}: a {kind} has an empty name")
-                if item.name in seen:
-                    raise WorldError(f"{w}: {kind} '{item.name}': name already used by a {seen[item.name]}")
-                seen[item.name] = kind
-    vnames = [v.name for v in world.variants]
-    for name in vnames:
-        if vnames.count(name) > 1:
-            raise WorldError(f"{w}: variant '{name}': defined twice")
-    if not (0.5 < world.door_height < world.wall_height):
-        raise WorldError(f"{w}: world: door_height must be between 0.5 m and wall_height")
-    if not (0.02 <= world.wall_thickness <= 1.0):
-        raise WorldError(f"{w}: world: wall_thickness must be between 0.02 and 1.0 m")
-
-
-def _check_rooms(world: World, w: str) -> None:
-    if not world.rooms:
-        raise WorldError(f"{w}: the world has no rooms")
-    for i, r in enumerate(world.rooms):
-        x0, y0, x1, y1 = r.rect
-        if x1 - x0 < 1.0 or y1 - y0 < 1.0:
-            raise WorldError(f"{w}: room '{r.name}': rect {r.rect} must be x0 < x1, y0 < y1, >= 1 m each way")
-        if r.style not in STYLES:
-            valid = ", ".join(STYLES)
-            raise WorldError(f"{w}: room '{r.name}': unknown texture style {r.style!r} (valid: {valid})")
-        for other in world.rooms[:i]:
-            ox0, oy0, ox1, oy1 = other.rect
-            if min(x1, ox1) - max(x0, ox0) > _TOL and min(y1, oy1) - max(y0, oy0) > _TOL:
-                raise WorldError(f"{w}: room '{r.name}': overlaps room '{other.name}'")
-
-
-def _check_doors(world: World, w: str) -> None:
-    t = world.wall_thickness
-    spans: list[tuple[str, str, float, float, str]] = []
-    for d in world.doors:
-        where = f"{w}: door '{d.name}'"
-        if d.width < _MIN_DOOR_WIDTH_M:
-            raise WorldError(f"{where}: width {d.width:g} m is narrower than {_MIN_DOOR_WIDTH_M} m")
-        hits = _rooms_on_line(world, d.at)
-        at = f"({d.at[0]:g}, {d.at[1]:g})"
-        if not hits:
-            raise WorldError(f"{where}: at {at} is not on any room wall")
-        if len(hits) == 1:
-            raise WorldError(
-                f"{where}: at {at} is on the outer {hits[0][1]} wall of room '{hits[0][0]}'; "
-                "a door must be on a wall shared by two rooms"
-            )
-        if len(hits) > 2:
-            raise WorldError(f"{where}: at {at} is at a corner where {len(hits)} room walls meet")
-        for room, side in hits:
-            frame = world.side_frame(room, side)
-            c = frame.s_of(*d.at)
-            if c - d.width / 2 < t or c + d.width / 2 > frame.length - t:
-                raise WorldError(
-                    f"{where}: {d.width:g} m wide at {at} runs past the wall shared by "
-                    f"'{hits[0][0]}' and '{hits[1][0]}' (leave {t:g} m of wall at each end)"
-                )
-            for r2, s2, a0, a1, other in spans:
-                if r2 == room and s2 == side and c - d.width / 2 < a1 and c + d.width / 2 > a0:
-                    raise WorldError(f"{where}: overlaps door '{other}'")
-            spans.append((room, side, c - d.width / 2, c + d.width / 2, d.name))
-
-
-def _check_posters(world: World, w: str) -> None:
-    rooms = {r.name for r in world.rooms}
-    for p in world.posters:
-        where = f"{w}: poster '{p.name}'"
-        if p.room not in rooms:
-            raise WorldError(f"{where}: no room {p.room!r}")
-        if p.wall not in SIDES:
-            raise WorldError(f"{where}: wall {p.wall!r} is not one of {', '.join(SIDES)}")
-        pw, ph = p.size
-        if pw <= 0 or ph <= 0:
-            raise WorldError(f"{where}: size must be positive")
-        frame = world.side_frame(p.room, p.wall)
-        s0, s1 = p.along - pw / 2, p.along + pw / 2
-        if s0 < world.wall_thickness / 2 or s1 > frame.length - world.wall_thickness / 2:
-            raise WorldError(f"{where}: spans {s0:g}..{s1:g} m along a {frame.length:g} m wall")
-        if p.z - ph / 2 < 0.0 or p.z + ph / 2 > world.wall_height:
-            raise WorldError(f"{where}: spans z {p.z - ph / 2:g}..{p.z + ph / 2:g} m outside the wall")
-        for g0, g1, door in world.door_gaps(p.room, p.wall):
-            if s0 < g1 and s1 > g0 and p.z - ph / 2 < world.door_height:
-                raise WorldError(f"{where}: covers door '{door}'")
-        for q in world.posters:
-            if q is p:
-                break
-            same_wall = q.room == p.room and q.wall == p.wall
-            apart_s, apart_z = abs(q.along - p.along), abs(q.z - p.z)
-            if same_wall and apart_s < (q.size[0] + pw) / 2 and apart_z < (q.size[1] + ph) / 2:
-                raise WorldError(f"{where}: overlaps poster '{q.name}'")
-
-
-def _prop_shapes(world: World) -> list[tuple[str, Shape]]:
-    out: list[tuple[str, Shape]] = [(f"shelf '{s.name}'", shelf_rect(s)) for s in world.shelves]
-    out += [(f"pillar '{p.name}'", Circle(p.at[0], p.at[1], p.radius)) for p in world.pillars]
-    out += [(f"box '{b.name}'", box_rect(b)) for b in world.boxes]
-    return out
-
-
-def _check_props(world: World, w: str) -> None:
-    for s in world.shelves:
-        if min(s.size) <= 0 or s.levels < 1:
-            raise WorldError(f"{w}: shelf '{s.name}': size must be positive and levels >= 1")
-        if s.size[2] > world.wall_height:
-            raise WorldError(f"{w}: shelf '{s.name}': taller than the walls")
-    for b in world.boxes:
-        if min(b.size) <= 0:
-            raise WorldError(f"{w}: box '{b.name}': size must be positive")
-    for p in world.pillars:
-        if p.radius <= 0:
-            raise WorldError(f"{w}: pillar '{p.name}': radius must be positive")
-    props = _prop_shapes(world)
-    for i, (name, shape) in enumerate(props):
-        cx, cy = (shape.cx, shape.cy)
-        if world.room_at(cx, cy) is None or not world.inside_rooms(shape):
-            raise WorldError(f"{w}: {name}: at ({cx:g}, {cy:g}) is outside every room")
-        hit = world.collision(shape, kinds=("wall", "poster"))
-        if hit is not None:
-            raise WorldError(f"{w}: {name}: at ({cx:g}, {cy:g}) intersects {hit.name}")
-        for other, oshape in props[:i]:
-            if overlaps(shape, oshape):
-                raise WorldError(f"{w}: {name}: overlaps {other}")
-
-
-def _check_start(world: World, s: StartPose, w: str) -> None:
-    where = f"{w}: start '{s.name}'"
-    if world.room_at(*s.at) is None:
-        raise WorldError(f"{where}: at ({s.at[0]:g}, {s.at[1]:g}) is outside every room")
-    hit = world.collision(footprint(s.pose))
-    if hit is not None:
-        raise WorldError(f"{where}: the robot's footprint at ({s.at[0]:g}, {s.at[1]:g}) is inside {hit.name}")
-
-
-TOUR_CLEARANCE_M = PASSAGE_RADIUS_M  # along segments: the robot drives aligned with them
-TURN_CLEARANCE_M = 0.4  # at waypoints the robot may turn in place: its circumscribed radius
-
-
-def _check_tour(world: World, t: Tour, w: str) -> None:
-    where = f"{w}: tour '{t.name}'"
-    try:
-        start = world.start(t.start)
-    except WorldError:
-        raise WorldError(f"{where}: no start pose {t.start!r}") from None
-    pts = [(start.x, start.y), *t.points]
-    for i, (x, y) in enumerate(pts):
-        if i > 0 and not world.is_free(x, y, TURN_CLEARANCE_M):
-            hit = world.collision(Circle(x, y, TURN_CLEARANCE_M))
-            what = hit.name if hit is not None else "the room's edge"
-            raise WorldError(f"{where}: waypoint {i} ({x:g}, {y:g}) has no room to turn in place: {what}")
-    for i in range(len(pts) - 1):
-        (x0, y0), (x1, y1) = pts[i], pts[i + 1]
-        n = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / 0.05))
-        for k in range(n + 1):
-            x, y = x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n
-            if not world.is_free(x, y, TOUR_CLEARANCE_M):
-                hit = world.collision(Circle(x, y, TOUR_CLEARANCE_M))
-                what = hit.name if hit is not None else "outside the rooms"
-                at = f"({x:.2f}, {y:.2f})"
-                raise WorldError(f"{where}: segment {i}->{i + 1} passes {at} too close to {what}")
-
-
-# ---------------------------------------------------------------------------------- loading
-
-_TABLES: dict[str, type] = {
-    "rooms": Room, "doors": Door, "posters": Poster, "shelves": Shelf, "pillars": Pillar,
-    "boxes": Box, "markings": Marking, "starts": StartPose, "tours": Tour,
-}
-_KINDS: dict[type, str] = {
-    Room: "room", Door: "door", Poster: "poster", Shelf: "shelf", Pillar: "pillar", Box: "box",
-    Marking: "marking", StartPose: "start", Move: "move", Tour: "tour",
-}
-_WORLD_KEYS = ("name", "description", "wall_height", "wall_thickness", "door_height", "variant")
-
-
-class _Parser:
-    """Turns the decoded TOML/JSON document into dataclasses, naming the element on any error."""
-
-    def __init__(self, source: str) -> None:
-        self.source = source
-
-    def fail(self, where: str, msg: str) -> WorldError:
-        return WorldError(f"{self.source}: {where}: {msg}")
-
-    def value(self, where: str, key: str, raw: Any, ftype: Any) -> Any:
-        t = str(ftype)
-        try:
-            if t in ("float", "float | None"):
-                if raw is None and "None" in t:
-                    return None
-                if isinstance(raw, bool) or not isinstance(raw, int | float):
-                    raise TypeError
-                return float(raw)
-            if t == "int":
-                if isinstance(raw, bool) or not isinstance(raw, int):
-                    raise TypeError
-                return raw
-            if t == "str":
-                if not isinstance(raw, str):
-                    raise TypeError
-                return raw
-            if t == "bool":
-                if not isinstance(raw, bool):
-                    raise TypeError
-                return raw
-            if t.startswith("tuple[float") or t.startswith("tuple[int"):
-                n = t.count(",") + 1
-                if not isinstance(raw, list | tuple) or len(raw) != n:
-                    raise TypeError
-                conv = float if "float" in t else int
-                if any(isinstance(v, bool) or not isinstance(v, int | float) for v in raw):
-                    raise TypeError
-                if conv is int and any(not isinstance(v, int) for v in raw):
-                    raise TypeError
-                return tuple(conv(v) for v in raw)
-            if t == "tuple[tuple[float, float], ...]":
-                if not isinstance(raw, list | tuple) or not raw:
-                    raise TypeError
-                pts = [self.value(where, key, p, "tuple[float, float]") for p in raw]
-                return tuple(pts)
-            if t == "tuple[str, ...]":
-                if not isinstance(raw, list | tuple) or not all(isinstance(v, str) for v in raw):
-                    raise TypeError
-                return tuple(raw)
-        except TypeError:
-            raise self.fail(where, f"key '{key}' has a bad value {raw!r} (expected {t})") from None
-        raise AssertionError(f"unhandled field type {t}")
-
-    def record(
-        self, cls: type, raw: Any, where: str, nested: Mapping[str, Any] | None = None, kind: str = ""
-    ) -> Any:
-        if not isinstance(raw, dict):
-            raise self.fail(where, f"expected a table, got {type(raw).__name__}")
-        if kind and isinstance(raw.get("name"), str):
-            where = f"{kind} '{raw['name']}'"
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        nested = nested or {}
-        for key in raw:
-            if key not in fields:
-                raise self.fail(where, f"unknown key '{key}' (valid: {', '.join(fields)})")
-        kwargs: dict[str, Any] = {}
-        for name, f in fields.items():
-            if name not in raw:
-                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                    raise self.fail(where, f"missing key '{name}'")
-                continue
-            if name in nested:
-                kwargs[name] = nested[name](raw[name], f"{where}: {name}")
-            else:
-                kwargs[name] = self.value(where, name, raw[name], f.type)
-        return cls(**kwargs)
-
-    def records(self, cls: type, raw: Any, where: str) -> tuple[Any, ...]:
-        if not isinstance(raw, list):
-            raise self.fail(where, "expected an array of tables ([[...]])")
-        kind = _KINDS.get(cls, "")
-        return tuple(self.record(cls, item, f"{where}[{i}]", kind=kind) for i, item in enumerate(raw))
-
-    def lighting(self, raw: Any, where: str) -> Lighting:
-        return self.record(Lighting, raw, where, {"lights": lambda r, wh: self.records(Light, r, wh)})
-
-    def variant(self, name: str, raw: Any) -> Variant:
-        where = f"variant '{name}'"
-        if not isinstance(raw, dict):
-            raise self.fail(where, "expected a table")
-        nested = {
-            "move": lambda r, wh: self.records(Move, r, wh),
-            "add_boxes": lambda r, wh: self.records(Box, r, wh),
-            "add_pillars": lambda r, wh: self.records(Pillar, r, wh),
-            "lighting": self.lighting,
-        }
-        return self.record(Variant, {"name": name, **raw}, where, nested)
-
-    def world(self, doc: Mapping[str, Any]) -> World:
-        allowed = {"world", "lighting", "variants", *_TABLES}
-        for key in doc:
-            if key not in allowed:
-                raise self.fail("file", f"unknown table '{key}' (valid: {', '.join(sorted(allowed))})")
-        head = doc.get("world")
-        if not isinstance(head, dict):
-            raise self.fail("file", "missing [world] table")
-        for key in head:
-            if key not in _WORLD_KEYS:
-                raise self.fail("world", f"unknown key '{key}' (valid: {', '.join(_WORLD_KEYS)})")
-        wfields = {f.name: f for f in dataclasses.fields(World)}
-        kwargs: dict[str, Any] = {}
-        if "name" not in head:
-            raise self.fail("world", "missing key 'name'")
-        for key in _WORLD_KEYS:
-            if key in head:
-                kwargs[key] = self.value("world", key, head[key], wfields[key].type)
-        for key, cls in _TABLES.items():
-            if key in doc:
-                kwargs[key] = self.records(cls, doc[key], key)
-        if "lighting" in doc:
-            kwargs["lighting"] = self.lighting(doc["lighting"], "lighting")
-        variants = doc.get("variants", {})
-        if not isinstance(variants, dict):
-            raise self.fail("variants", "expected [variants.<name>] tables")
-        kwargs["variants"] = tuple(self.variant(n, v) for n, v in variants.items())
-        if "rooms" not in kwargs:
-            raise self.fail("file", "no [[rooms]]")
-        return World(**kwargs)
-
-
-def world_path(name_or_path: str | Path) -> Path:
-    """A shipped world by name ("warehouse-4") or a path to a world file."""
-    p = Path(name_or_path)
-    if p.suffix in (".toml", ".json") or p.exists():
-        return p
-    shipped = WORLDS_DIR / f"{name_or_path}.toml"
-    if shipped.exists():
-        return shipped
-    valid = ", ".join(shipped_worlds())
-    raise WorldError(f"{name_or_path}: no such world file or shipped world (shipped: {valid})")
-
-
-def shipped_worlds() -> tuple[str, ...]:
-    return tuple(sorted(p.stem for p in WORLDS_DIR.glob("*.toml")))
-
-
-def parse_world(doc: Mapping[str, Any], source: str = "<world>") -> World:
-    """Build and validate a World from a decoded document; errors start with ``source``."""
-    world = _Parser(source).world(doc)
-    validate_world(world, source)
-    return world
-
-
-def load_world(name_or_path: str | Path, variant: str | None = None) -> World:
-    """Load, validate and (optionally) apply a variant. Raises WorldError naming the element."""
-    path = world_path(name_or_path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise WorldError(f"{path}: cannot read: {exc.strerror}") from exc
-    try:
-        doc = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise WorldError(f"{path.name}: not valid {path.suffix[1:].upper()}: {exc}") from exc
-    return parse_world(doc, path.name).with_variant(variant)
-
-
-# ----------------------------------------------------------------------------------- saving
-
-
-def world_to_dict(world: World) -> dict[str, Any]:
-    """The document ``parse_world`` reads back to an equal World (every field written)."""
-
-    def plain(obj: Any) -> Any:
-        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-            values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-            return {k: plain(v) for k, v in values.items() if v is not None}
-        if isinstance(obj, tuple | list):
-            return [plain(v) for v in obj]
-        return obj
-
-    doc: dict[str, Any] = {"world": {k: getattr(world, k) for k in _WORLD_KEYS}}
-    doc["lighting"] = plain(world.lighting)
-    for key in _TABLES:
-        items = getattr(world, key)
-        if items:
-            doc[key] = plain(items)
-    doc["variants"] = {v.name: {k: x for k, x in plain(v).items() if k != "name"} for v in world.variants}
-    return doc
-
-
-def save_world(world: World, path: str | Path) -> None:
-    """Write ``world`` as TOML (or JSON when the path ends in .json)."""
-    p = Path(path)
-    doc = world_to_dict(world)
-    text = json.dumps(doc, indent=1) if p.suffix == ".json" else dumps_toml(doc)
-    p.write_text(text, encoding="utf-8")
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a valid TOML basic string
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def _is_table_list(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
-def _toml_table(lines: list[str], path: str, table: Mapping[str, Any], array: bool) -> None:
-    lines.append(f"[[{path}]]" if array else f"[{path}]")
-    subs = []
-    for k, v in table.items():
-        if isinstance(v, dict) or _is_table_list(v):
-            subs.append((k, v))
-        else:
-            lines.append(f"{k} = {_toml_value(v)}")
-    for k, v in subs:
-        if isinstance(v, dict):
-            _toml_table(lines, f"{path}.{k}", v, False)
-        else:
-            for item in v:
-                _toml_table(lines, f"{path}.{k}", item, True)
-
-
-def dumps_toml(doc: Mapping[str, Any]) -> str:
-    """A small TOML writer for world documents (tables, arrays of tables, scalars, arrays)."""
-    lines: list[str] = []
-    for key, value in doc.items():
-        if key == "variants":
-            for vname, vdoc in value.items():
-                lines.append("")
-                _toml_table(lines, f"variants.{json.dumps(vname)}", vdoc, False)
-        elif isinstance(value, dict):
-            lines.append("")
-            _toml_table(lines, key, value, False)
-        else:
-            for item in value:
-                lines.append("")
-                _toml_table(lines, key, item, True)
-    return "\n".join(lines).lstrip() + "\n"
+__all__ = [
+    "SIDES", "WORLDS_DIR", "Box", "Door", "Doorway", "FreeGrid", "Light", "Lighting", "Marking", "Move",
+    "Obstacle", "Pillar", "Poster", "Room", "Shelf", "SideFrame", "StartPose", "Tour", "Variant", "WallPiece",
+    "World", "WorldError", "box_rect", "dumps_toml", "load_world", "parse_world", "poster_rect", "save_world",
+    "shelf_rect", "shipped_worlds", "validate_world", "world_path", "world_to_dict",
+]
