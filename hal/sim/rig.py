@@ -163,14 +163,20 @@ class SimRig:
     def now(self) -> float:
         return self.sim.now()
 
-    def step(self) -> float:
-        """One physics dt: emulators read the bus and ramp, the robot moves, the scanner sends."""
+    def step(self, *, scan: bool = False) -> float:
+        """One physics dt: emulators read the bus and ramp, the robot moves, the scanner sends.
+
+        The scanner sends every 40 ms of simulated time; ``scan=True`` makes it send this step too
+        (benchmarks measure the whole chain every step).
+        """
         with self.lock:
             t = self.sim.now()
             self.drives.step(t, self.sim.dt)
             left, right = self.drives.wheel_speeds()
             now = self.sim.step(left, right)
-            if now + 1e-9 >= self._next_scan_t:
+            if scan:
+                self.scanner.emit(self.sim.scan())
+            elif now + 1e-9 >= self._next_scan_t:
                 self.scanner.emit(self.sim.scan())
                 self._next_scan_t += SCAN_PERIOD_S
             self.steps += 1
