@@ -91,7 +91,12 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own sub-commands: each has ``register(subparsers)`` and sets ``func``.
-COMMAND_MODULES: tuple[str, ...] = ("app.commands.record", "app.commands.map", "app.commands.roomnet")
+COMMAND_MODULES: tuple[str, ...] = (
+    "app.commands.record",
+    "app.commands.map",
+    "app.commands.roomnet",
+    "app.commands.sim",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,4 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the imported module's main, not this __main__ copy: command modules raise app.cli.CliError,
+    # which must be the class main() catches.
+    from app.cli import main as _main
+
+    sys.exit(_main())
