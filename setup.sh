@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up roomnav on a fresh Debian machine: system libraries, then a virtual environment in .venv.
 #   ./setup.sh          runtime + simulator (enough for `roomnav demo`)
-#   ./setup.sh --dev    also the test and lint tools
+#   ./setup.sh --dev    also the test and lint tools, and PyTorch (the tests train small models)
 #   ./setup.sh --train  also PyTorch (CPU) for training RoomNet
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -9,7 +9,7 @@ cd "$(dirname "$0")"
 extras="sim"
 for arg in "$@"; do
   case "$arg" in
-    --dev) extras="$extras,dev" ;;
+    --dev) extras="$extras,dev,train" ;;  # the tests train and export small RoomNets
     --train) extras="$extras,train" ;;
     *) echo "setup.sh: unknown option '$arg' (use --dev, --train)" >&2; exit 2 ;;
   esac

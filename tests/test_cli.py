@@ -91,3 +91,10 @@ def test_hal_demo_runs_to_ok(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads((tmp_path / "hal-demo.json").read_text())
     assert summary["ok"] and summary["recovered"] and "0x2310" in summary["fault_reported"]
+
+
+def test_bench_sim_prints_closed_loop_steps_and_render_times() -> None:
+    proc = run_cli("bench", "sim", "--quick")
+    assert proc.returncode == 0, proc.stderr
+    for name in ("closed-loop step", "render 320x240", "render 640x480", "ray cast 541 beams"):
+        assert name in proc.stdout
