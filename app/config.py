@@ -35,11 +35,101 @@ class LogConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class MatchingConfig:
+    """Feature matcher (app.matching): map and query images are described at one working size."""
+
+    detector: str = "orb"  # orb (default, a few ms per pair) | sift (several times slower)
+    features: int = 500  # keypoints detected per image (the denominator of m_s)
+    width: int = 320  # working image width: every image is resized to width x height first
+    height: int = 240  # working image height
+    ratio: float = 0.75  # Lowe ratio test: best distance < ratio * second best
+    ransac_px: float = 3.0  # RANSAC homography reprojection threshold, pixels at the working size
+    min_matches: int = 8  # fewer ratio-test matches than this -> no verification, m_s = 0
+
+
+@dataclass(frozen=True, slots=True)
+class AvoidanceConfig:
+    """Obstacle avoidance from the scan (app.avoidance): a dynamic window over (v, w)."""
+
+    horizon_s: float = 2.0  # each candidate (v, w) is rolled out this long
+    step_s: float = 0.1  # rollout step and the control period the window is computed for
+    max_accel_m_s2: float = 0.5  # the window: v may change this much per second
+    max_angular_accel_rad_s2: float = 2.0  # the window: w may change this much per second
+    v_samples: int = 7  # candidate forward speeds across the window
+    w_samples: int = 15  # candidate turn rates across the window
+    clearance_m: float = 0.05  # the footprint grown by this may not touch a scan point
+    clearance_good_m: float = 0.5  # clearance beyond this earns no more reward
+    heading_weight: float = 1.0  # cost of |w - w_visual| / max turn rate
+    speed_weight: float = 0.5  # cost of |v - v_visual| / max speed
+    clearance_weight: float = 1.0  # cost of clearance short of clearance_good_m
+    range_m: float = 4.0  # scan points farther than this are ignored
+
+
+@dataclass(frozen=True, slots=True)
+class PolicyConfig:
+    """Local navigation policy (app.policy): the paper's rules and constants, steering, search, goal."""
+
+    m_s0: float = 0.1  # identified when the matching score m_s > m_s0
+    eta: float = 1.0  # v = eta * d(m_s)/dt (gain of the score gradient, s)
+    l: int = 10  # C_t window: C_t = sum_{i=0..l} exp(-|r - r_{t-i}|), so C_t <= l + 1  # noqa: E741
+    c_o: float = 1.1  # C_o: reached when v < 0 and m_s * C_t < C_o (m_s < C_o/(l+1) in one room)
+    gradient_window_s: float = 1.5  # v is the least-squares slope of m_s over this much history
+    reached_confirm: int = 2  # consecutive predictions the reached rule must hold for
+    lost_timeout_s: float = 5.0  # identified, then m_s <= m_s0 this long without reached -> lost
+    camera_hfov_deg: float = 69.0  # horizontal field of view of the query camera (D435i colour)
+    heading_gain: float = 1.2  # w = -heading_gain * bearing of the target view (1/s)
+    max_turn_rad_s: float = 0.6  # turn rate limit of the visual steering
+    max_speed_m_s: float = 0.4  # forward speed at m_s >= m_s_full, target straight ahead
+    min_speed_m_s: float = 0.1  # forward speed at m_s = m_s0
+    m_s_full: float = 0.3  # the score at which the speed law reaches max_speed_m_s
+    fall_speed_floor: float = 0.5  # while m_s falls the speed is scaled by max(floor, 1 + v)
+    identify_timeout_s: float = 15.0  # not identified this long -> search (turn to scan)
+    search_turn_rad_s: float = 0.4  # turn rate of the search scan
+    search_turns: float = 1.0  # full turns scanned before asking for init_rotate again
+    goal_m_s: float = 0.3  # final goal: m_s at least this ...
+    goal_scale_tol: float = 0.1  # ... and keypoint scale ratio query/goal >= 1 - this ...
+    goal_bearing_deg: float = 10.0  # ... and the goal view within this bearing ...
+    goal_confirm: int = 3  # ... on this many consecutive frames -> stop at the goal
+    avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+
+
+@dataclass(frozen=True, slots=True)
+class FootprintConfig:
+    """Robot outline in the axle frame (x ahead, y left, origin mid-axle) and the scanner's place."""
+
+    front_m: float = 0.3  # axle to the front edge
+    rear_m: float = 0.3  # axle to the rear edge
+    half_width_m: float = 0.25  # half the robot's width
+    scanner_x_m: float = 0.25  # the scanner sits this far ahead of the axle, on the centre line
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyConfig:
+    """The LiDAR interlock (app.safety): the last software gate before the drives."""
+
+    stop_action: str = "quick_stop"  # quick_stop (CiA-402 quick-stop ramp, latched) | stop (zero velocity)
+    silence_timeout_s: float = 0.08  # no scan for this long (2 scan periods) -> stop
+    hold_s: float = 0.5  # every stop cause must be clear this long before commands pass again
+    warning_speed_m_s: float = 0.2  # forward/backward speed limit while the warning field is intruded
+    deceleration_m_s2: float = 1.0  # braking the stop zone assumes (below the drives' ramps)
+    reaction_s: float = 0.06  # scan period + processing + drive response, travelled before braking
+    stop_margin_m: float = 0.1  # the stop zone reaches this far beyond the braking distance
+    side_margin_m: float = 0.05  # the stop zone is this much wider than the robot on each side
+    zone_hysteresis_m: float = 0.05  # commands are limited this much short of the stop zone
+    turn_margin_m: float = 0.1  # turning radius = footprint circumscribed radius + this
+    max_reverse_m_s: float = 0.1  # the scanner cannot see behind: reversing is limited to this
+    footprint: FootprintConfig = field(default_factory=FootprintConfig)
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     log: LogConfig = field(default_factory=LogConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     drive: DriveConfig = field(default_factory=DriveConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
 
 # Values outside these sets are rejected by name; backends are checked by the HAL registry too.
@@ -50,6 +140,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "lidar.backend": ("s300", "sim"),
     "drive.backend": ("cia402", "sim"),
     "drive.interface": ("socketcan", "virtual", "pcan", "kvaser", "slcan", "socketcand"),
+    "matching.detector": ("orb", "sift"),
+    "safety.stop_action": ("quick_stop", "stop"),
 }
 
 
@@ -78,6 +170,51 @@ POSITIVE: frozenset[str] = frozenset(
         "lidar.fields.protective_half_width_m",
         "lidar.fields.warning_range_m",
         "lidar.fields.warning_half_width_m",
+        "matching.features",
+        "matching.width",
+        "matching.height",
+        "matching.ratio",
+        "matching.ransac_px",
+        "matching.min_matches",
+        "policy.m_s0",
+        "policy.eta",
+        "policy.l",
+        "policy.c_o",
+        "policy.gradient_window_s",
+        "policy.reached_confirm",
+        "policy.lost_timeout_s",
+        "policy.camera_hfov_deg",
+        "policy.heading_gain",
+        "policy.max_turn_rad_s",
+        "policy.max_speed_m_s",
+        "policy.min_speed_m_s",
+        "policy.m_s_full",
+        "policy.fall_speed_floor",
+        "policy.identify_timeout_s",
+        "policy.search_turn_rad_s",
+        "policy.search_turns",
+        "policy.goal_m_s",
+        "policy.goal_scale_tol",
+        "policy.goal_bearing_deg",
+        "policy.goal_confirm",
+        "policy.avoidance.horizon_s",
+        "policy.avoidance.step_s",
+        "policy.avoidance.max_accel_m_s2",
+        "policy.avoidance.max_angular_accel_rad_s2",
+        "policy.avoidance.v_samples",
+        "policy.avoidance.w_samples",
+        "policy.avoidance.clearance_good_m",
+        "policy.avoidance.range_m",
+        "safety.silence_timeout_s",
+        "safety.hold_s",
+        "safety.warning_speed_m_s",
+        "safety.deceleration_m_s2",
+        "safety.reaction_s",
+        "safety.stop_margin_m",
+        "safety.turn_margin_m",
+        "safety.footprint.front_m",
+        "safety.footprint.rear_m",
+        "safety.footprint.half_width_m",
     }
 )
 NODE_IDS: frozenset[str] = frozenset({"drive.left_node", "drive.right_node"})
@@ -205,6 +342,30 @@ def _check_cross_keys(cfg: Config) -> None:
     f = cfg.lidar.fields
     if f.warning_range_m < f.protective_range_m:
         raise ConfigError("lidar.fields.warning_range_m must not be smaller than protective_range_m")
+    _check_navigation_keys(cfg)
+
+
+def _check_navigation_keys(cfg: Config) -> None:
+    """Matching, policy and safety values that only make sense together."""
+    p = cfg.policy
+    if not 0 < p.m_s0 < 1:
+        raise ConfigError(f"policy.m_s0 = {p.m_s0!r} must lie between 0 and 1 (m_s is a fraction)")
+    if p.min_speed_m_s > p.max_speed_m_s:
+        raise ConfigError("policy.min_speed_m_s must not be larger than policy.max_speed_m_s")
+    if p.m_s_full <= p.m_s0:
+        raise ConfigError("policy.m_s_full must be larger than policy.m_s0")
+    if not 0 < p.fall_speed_floor <= 1:
+        raise ConfigError(f"policy.fall_speed_floor = {p.fall_speed_floor!r} must lie in (0, 1]")
+    if not 0 < cfg.matching.ratio < 1:
+        raise ConfigError(f"matching.ratio = {cfg.matching.ratio!r} must lie between 0 and 1")
+    if cfg.matching.min_matches < 4:
+        raise ConfigError("matching.min_matches must be at least 4 (a homography needs 4 points)")
+    f = cfg.safety.footprint
+    if not 0 <= f.scanner_x_m <= f.front_m:
+        raise ConfigError("safety.footprint.scanner_x_m must lie between the axle and the front edge")
+    for key in ("stop_margin_m", "side_margin_m", "zone_hysteresis_m", "max_reverse_m_s"):
+        if getattr(cfg.safety, key) < 0:
+            raise ConfigError(f"safety.{key} must not be negative")
 
 
 def load_config(path: str | Path | None = None, environ: Mapping[str, str] | None = None) -> Config:
@@ -252,12 +413,17 @@ def iter_keys(cls: type = Config, prefix: str = "") -> list[tuple[str, str, Any]
 
 
 __all__ = [
+    "AvoidanceConfig",
     "CameraConfig",
     "Config",
     "ConfigError",
     "DriveConfig",
+    "FootprintConfig",
     "LidarConfig",
     "LogConfig",
+    "MatchingConfig",
+    "PolicyConfig",
+    "SafetyConfig",
     "ScannerFieldConfig",
     "config_from_dict",
     "iter_keys",
@@ -274,7 +440,7 @@ def _field_comments(cls: type) -> dict[str, str]:
     for line in inspect.getsource(cls).splitlines():
         m = re.match(r"\s+(\w+):[^#]*#\s*(.+)$", line)
         if m:
-            comments[m.group(1)] = m.group(2).strip()
+            comments[m.group(1)] = m.group(2).split("# noqa")[0].strip()  # lint markers are not docs
     return comments
 
 
