@@ -122,6 +122,25 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class NavigatorConfig:
+    """Mission state machine (app.navigator) and goal resolution (app.goal); docs/state-machine.md."""
+
+    init_rotate_deg: float = 360.0  # init_rotate ends after this much in-place turn (odometry) ...
+    init_rotate_s: float = 16.0  # ... or this long, whichever first (n2 * t2: RoomNet's long memory is full)
+    rotate_rad_s: float = 0.4  # in-place turn rate while init_rotate and classify fill RoomNet's memories
+    belief_min: float = 0.6  # an estimate is evidence of its room when the belief's maximum is at least this
+    transit_max: float = 0.5  # ... and RoomNet's transit probability is below this (not in a doorway)
+    classify_cycles: int = 5  # classify -> plan after this many consecutive estimates of one room
+    classify_timeout_s: float = 20.0  # no room known this long in classify -> lost (init_rotate again)
+    replan_cycles: int = 10  # a room off the plan this many consecutive estimates -> replan from it
+    leg_timeout_s: float = 180.0  # one target not reached in this long (interlock stops excluded) -> lost
+    lost_retries: int = 3  # lost this many times with no target reached in between -> stopped
+    fault_hold_s: float = 2.0  # every fault must stay clear this long before init_rotate again
+    history: int = 256  # transitions kept for the service status and plots
+    goal_m_s_min: float = 0.1  # a goal image is confirmed in a room when its best m_s there reaches this
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     log: LogConfig = field(default_factory=LogConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -130,6 +149,7 @@ class Config:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
 
 
 # Values outside these sets are rejected by name; backends are checked by the HAL registry too.
@@ -215,6 +235,19 @@ POSITIVE: frozenset[str] = frozenset(
         "safety.footprint.front_m",
         "safety.footprint.rear_m",
         "safety.footprint.half_width_m",
+        "navigator.init_rotate_deg",
+        "navigator.init_rotate_s",
+        "navigator.rotate_rad_s",
+        "navigator.belief_min",
+        "navigator.transit_max",
+        "navigator.classify_cycles",
+        "navigator.classify_timeout_s",
+        "navigator.replan_cycles",
+        "navigator.leg_timeout_s",
+        "navigator.lost_retries",
+        "navigator.fault_hold_s",
+        "navigator.history",
+        "navigator.goal_m_s_min",
     }
 )
 NODE_IDS: frozenset[str] = frozenset({"drive.left_node", "drive.right_node"})
@@ -366,6 +399,10 @@ def _check_navigation_keys(cfg: Config) -> None:
     for key in ("stop_margin_m", "side_margin_m", "zone_hysteresis_m", "max_reverse_m_s"):
         if getattr(cfg.safety, key) < 0:
             raise ConfigError(f"safety.{key} must not be negative")
+    n = cfg.navigator
+    for key in ("belief_min", "transit_max", "goal_m_s_min"):
+        if not 0 < getattr(n, key) <= 1:
+            raise ConfigError(f"navigator.{key} = {getattr(n, key)!r} must lie in (0, 1]")
 
 
 def load_config(path: str | Path | None = None, environ: Mapping[str, str] | None = None) -> Config:
@@ -422,6 +459,7 @@ __all__ = [
     "LidarConfig",
     "LogConfig",
     "MatchingConfig",
+    "NavigatorConfig",
     "PolicyConfig",
     "SafetyConfig",
     "ScannerFieldConfig",
