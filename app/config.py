@@ -53,10 +53,16 @@ class AvoidanceConfig:
 
     horizon_s: float = 2.0  # each candidate (v, w) is rolled out this long
     step_s: float = 0.1  # rollout step and the control period the window is computed for
+    max_turn_rad_s: float = 0.8  # candidate turn rates stay within +- this
+    heading_lookahead_s: float = 0.8  # the visual twist points at theta_d = w_d * this
+    open_m: float = 1.5  # a heading is open when its corridor is free this far beyond the bumper
+    max_heading_deg: float = 90.0  # open headings are looked for within +- this
+    heading_step_deg: float = 3.0  # spacing of the headings looked at
+    side_hysteresis_deg: float = 20.0  # the other side must be this much nearer theta_d to switch to it
     max_accel_m_s2: float = 0.5  # the window: v may change this much per second
     max_angular_accel_rad_s2: float = 2.0  # the window: w may change this much per second
-    v_samples: int = 7  # candidate forward speeds across the window
-    w_samples: int = 15  # candidate turn rates across the window
+    v_samples: int = 5  # candidate forward speeds across the window
+    w_samples: int = 11  # candidate turn rates across the window
     clearance_m: float = 0.05  # the footprint grown by this may not touch a scan point
     clearance_good_m: float = 0.5  # clearance beyond this earns no more reward
     heading_weight: float = 1.0  # cost of |w - w_visual| / max turn rate
@@ -69,7 +75,7 @@ class AvoidanceConfig:
 class PolicyConfig:
     """Local navigation policy (app.policy): the paper's rules and constants, steering, search, goal."""
 
-    m_s0: float = 0.1  # identified when the matching score m_s > m_s0
+    m_s0: float = 0.05  # identified when the matching score m_s > m_s0
     eta: float = 1.0  # v = eta * d(m_s)/dt (gain of the score gradient, s)
     l: int = 10  # C_t window: C_t = sum_{i=0..l} exp(-|r - r_{t-i}|), so C_t <= l + 1  # noqa: E741
     c_o: float = 1.1  # C_o: reached when v < 0 and m_s * C_t < C_o (m_s < C_o/(l+1) in one room)
@@ -220,6 +226,11 @@ POSITIVE: frozenset[str] = frozenset(
         "policy.avoidance.horizon_s",
         "policy.avoidance.step_s",
         "policy.avoidance.max_accel_m_s2",
+        "policy.avoidance.max_turn_rad_s",
+        "policy.avoidance.heading_lookahead_s",
+        "policy.avoidance.open_m",
+        "policy.avoidance.max_heading_deg",
+        "policy.avoidance.heading_step_deg",
         "policy.avoidance.max_angular_accel_rad_s2",
         "policy.avoidance.v_samples",
         "policy.avoidance.w_samples",
