@@ -34,7 +34,7 @@ from app.log import setup_logging
 from app.recording import RecordingError, RecordingInfo, RecordingReader
 
 # Modules that add actions to `roomnav record`: each has ``register_action(actions)``.
-RECORD_ACTION_MODULES: tuple[str, ...] = ()
+RECORD_ACTION_MODULES: tuple[str, ...] = ("app.commands.record_sim",)
 
 _DEFAULTS = ProposalConfig()
 
