@@ -79,3 +79,28 @@ def test_teleop_drives_from_the_keyboard() -> None:
             proc.kill()
             proc.wait()
         os.close(master)
+
+
+def test_sim_drive_writes_the_recording_plan_and_frames(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "sim", "drive", "--world", "warehouse-4",
+         "--route", str(REPO / "docs" / "examples" / "route-warehouse-4.toml"), "--out", str(tmp_path)],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "rooms dock -> storage -> dock, collisions 0" in proc.stdout
+    for name in ("drive.mcap", "plan.png", "frames.png", "trajectory.json"):
+        assert (tmp_path / name).stat().st_size > 0
+    check = subprocess.run([sys.executable, "-m", "app.cli", "record", "check", str(tmp_path / "drive.mcap")],
+                           cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_sim_drive_rejects_a_bad_route_in_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "route.toml"
+    bad.write_text("wayponts = [[1, 2]]\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "sim", "drive", "--route", str(bad), "--out", str(tmp_path)],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "wayponts" in proc.stderr

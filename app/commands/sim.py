@@ -1,5 +1,8 @@
-"""`roomnav sim view|teleop`: look at the simulated warehouse and drive it by hand.
+"""`roomnav sim drive|view|teleop`: drive a scripted route, look at the world, drive it by hand.
 
+`roomnav sim drive` drives a route file (waypoints or twist segments) through the real drivers
+and writes the MCAP recording of what the camera and scanner saw, a plan with the trajectory and
+a contact sheet of frames.
 `roomnav sim view` writes the top-down plan (rooms, doors, props, start poses, a trajectory when
 given) and a contact sheet of camera views from each room. `roomnav sim teleop` drives the
 simulated robot from the keyboard, in real time, through the real drivers (CiA-402 client on a
@@ -46,6 +49,53 @@ def _load_trajectory(path: Path) -> list[tuple[float, float]]:
         return [(float(p[0]), float(p[1])) for p in points]
     except (TypeError, ValueError, IndexError, KeyError):
         raise CliError(f"{path}: a trajectory is a list of [x, y] (or {{'trajectory': [...]}})") from None
+
+
+def _cmd_drive(args: argparse.Namespace) -> int:
+    """Drive a scripted route through the real drivers; write the recording, a plan and frames."""
+    from app.cli import CliError
+    from app.recording import RecordingReader, RecordingWriter
+    from app.sim_drive import RouteError, drive_route, load_route
+    from hal.sim.plan_view import contact_sheet, plan_image, save_png
+    from hal.sim.rig import SimRig
+
+    try:
+        route = load_route(args.route)
+    except (RouteError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    recording = out / "drive.mcap"
+    meta = {"world": args.world, "variant": args.variant or "", "route": str(args.route)}
+    meta["seed"] = str(args.seed)
+    with (
+        SimRig(args.world, variant=args.variant, start=args.start, seed=args.seed) as rig,
+        RecordingWriter(recording, metadata=meta) as recorder,
+    ):
+        result = drive_route(rig, route, recorder=recorder, camera_size=(width, height))
+        world = rig.sim.world
+    trajectory = [(x, y) for _, x, y, _ in result.trajectory]
+    (out / "trajectory.json").write_text(json.dumps({"trajectory": trajectory}) + "\n")
+    stem = world.name + (f"-{args.variant}" if args.variant else "")
+    save_png(plan_image(world, route=trajectory, title=f"{stem}: {args.route.name}"), out / "plan.png")
+    frames = list(RecordingReader(recording).frames())
+    pick = frames[:: max(1, len(frames) // 12)][:12]
+    views = [(f"t={f.timestamp:.1f} s", f.color) for f in pick]
+    rows = [(f"frames {4 * i + 1}-{4 * i + len(views[4 * i : 4 * i + 4])}", views[4 * i : 4 * i + 4])
+            for i in range((len(views) + 3) // 4)]
+    if rows:
+        save_png(contact_sheet(rows), out / "frames.png", colours=192)
+    sys.stdout.write(
+        f"drove {result.distance_m:.1f} m in {result.duration_s:.1f} s simulated "
+        f"({result.wall_s:.1f} s wall), "
+        f"rooms {' -> '.join(result.rooms)}, collisions {result.collisions}, frames {result.frames}\n"
+        f"wrote {recording}, {out / 'plan.png'}, {out / 'frames.png'}, {out / 'trajectory.json'}\n"
+    )
+    if not result.ok:
+        sys.stdout.write(f"NOT OK: {result.stopped or 'faults: ' + '; '.join(result.faults)}\n")
+        return 1
+    return 0
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
@@ -150,8 +200,17 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    sim = sub.add_parser("sim", help="the simulated warehouse: view, teleop")
+    sim = sub.add_parser("sim", help="the simulated warehouse: drive, view, teleop")
     actions = sim.add_subparsers(dest="sim_action", required=True, metavar="ACTION")
+
+    drive = actions.add_parser("drive", help="drive a scripted route and write what the camera saw")
+    _world_arg(drive)
+    drive.add_argument("--route", type=Path, required=True, help="TOML/JSON: waypoints or twist segments")
+    drive.add_argument("--start", default=None, help="named start pose")
+    drive.add_argument("--seed", type=int, default=0, help="seeds wheel slip and encoder noise")
+    drive.add_argument("--size", default="320x240", help="camera size WxH")
+    drive.add_argument("--out", default="out/sim-drive", help="output folder")
+    drive.set_defaults(func=_cmd_drive, quiet_logs=True)
 
     view = actions.add_parser("view", help="top-down plan PNG and a contact sheet of camera views")
     _world_arg(view)
