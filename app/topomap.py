@@ -423,8 +423,9 @@ class TopoMap:
         return self.root / ROOMNET_DIR
 
     # -- goal resolution (paper: goal image I_g -> its room r, the Dijkstra target) -------------
-    # Added by the perception/matching work: RoomNet on I_g, confirmed by matching I_g against
-    # ``room_images(r)``; then ``plan(current_room, r)``. Nothing here depends on how it is done.
+    # Lives in app/goal.py (``resolve_goal``, ``goal_from_map_image``): RoomNet on I_g ranks the
+    # rooms, matching I_g against ``room_images(r)`` confirms one; then ``plan(current_room, r)``.
+    # It needs only ``rooms``, ``room_images``, ``image`` and ``graph.images`` from here.
 
 
 def _cost(e: TransitEdge, key: Literal["time", "distance"]) -> float:
