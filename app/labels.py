@@ -28,7 +28,9 @@ from app.log import get_logger
 from app.recording import (
     METADATA_LABELS,
     ROOM_LABEL_SPEC,
+    TOPIC_ODOM,
     TOPIC_ROOM_LABEL,
+    TOPIC_SCAN,
     ChunkedMcapWriter,
     RawMessage,
     RecordingError,
@@ -37,7 +39,7 @@ from app.recording import (
     label_payload,
     to_ns,
 )
-from hal.types import Frame
+from hal.types import Frame, Scan
 
 log = get_logger(__name__)
 
@@ -279,6 +281,19 @@ class ProposalConfig:
     threshold_ratio: a boundary scores at least this many times the median score (rooms fill
                     most of a drive, so the median is the within-room level)
     min_score:      ... and at least this much in absolute terms (a still robot has no peaks)
+
+    Door passages (recordings with /scan and /odom; see ``door_passages``):
+    door_passages:    use them: a boundary is moved from the appearance change to the door
+    max_door_width_m: the scanner's free width across the robot at a door is at most this
+    max_door_depth_m: ... over at most this much travel (a wall's depth, not a corridor)
+    door_widening_m:  ... and it widens by at least this within 1.5 m of travel on both sides
+    side_sector_deg:  beams from lo to hi degrees off the heading, each side, measure that width
+    scanner_ahead_m:  the scanner is this far ahead of the point a label places (the axle)
+    camera_lead_m:    the camera sees the next room change from up to this far before the door
+    door_after_m:     ... and the view still changes this far after it (the robot turns to its
+                      next goal): appearance peaks in between belong to the door
+    passage_ratio:    a passage counts when the appearance changed around it (that window) by
+                      at least this many times the median score
     """
 
     window_s: float = 2.0
@@ -287,10 +302,22 @@ class ProposalConfig:
     threshold_ratio: float = 2.0
     min_score: float = 0.5
     reduce: int = 4
+    door_passages: bool = True
+    max_door_width_m: float = 2.0
+    max_door_depth_m: float = 1.0
+    door_widening_m: float = 0.8
+    side_sector_deg: tuple[float, float] = (80.0, 100.0)
+    scanner_ahead_m: float = 0.25
+    camera_lead_m: float = 4.0
+    door_after_m: float = 1.5
+    passage_ratio: float = 1.25
 
     def __post_init__(self) -> None:
         if self.window_s <= 0 or self.min_segment_s <= 0 or self.sample_period_s < 0:
             raise LabelError("window_s and min_segment_s must be > 0, sample_period_s >= 0")
+        lo, hi = self.side_sector_deg
+        if not 0.0 < lo < hi < 180.0 or self.max_door_width_m <= 0 or self.max_door_depth_m <= 0:
+            raise LabelError("side_sector_deg must be 0 < lo < hi < 180, door sizes > 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -299,11 +326,14 @@ class Boundary:
 
     ``score`` is the appearance distance between the windows before and after; ``confidence``
     is ``1 - threshold / score`` in [0, 1): 0 just at the detection threshold, near 1 far above.
+    ``evidence`` says where ``t_s`` comes from: the appearance peak, or the door passage the
+    laser scanner saw (the camera sees a room seconds before the robot is through its door).
     """
 
     t_s: float
     score: float
     confidence: float
+    evidence: str = "appearance"  # "appearance" (frames alone) or "door" (placed at a door passage)
 
 
 _HSV_BINS: Final = (18, 4)  # hue x saturation: colour identity, little light dependence
@@ -400,34 +430,184 @@ def pick_boundaries(
     return sorted(chosen, key=lambda b: b.t_s)
 
 
-def propose_from_frames(frames: Iterable[Frame], cfg: ProposalConfig | None = None) -> list[Boundary]:
-    """Proposals from frames in time order; times in the result are the frames' own timestamps."""
-    cfg = cfg or ProposalConfig()
+def frame_change_scores(
+    frames: Iterable[Frame], cfg: ProposalConfig
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(times, two-window change scores) of frames, in time order."""
     times: list[float] = []
     rows: dict[str, list[npt.NDArray[np.float64]]] = {}
     for frame in frames:
         times.append(frame.timestamp)
         for key, value in frame_descriptor(frame.color).items():
             rows.setdefault(key, []).append(value)
-    if len(times) < 4:
-        return []
     t = np.asarray(times, dtype=np.float64)
+    if t.size < 4:
+        return t, np.zeros(t.size)
     order = np.argsort(t, kind="stable")
     blocks = {k: np.asarray(v)[order] for k, v in rows.items()}
     t = t[order]
-    return pick_boundaries(t, change_scores(t, blocks, cfg.window_s), cfg)
+    return t, change_scores(t, blocks, cfg.window_s)
+
+
+def propose_from_frames(frames: Iterable[Frame], cfg: ProposalConfig | None = None) -> list[Boundary]:
+    """Proposals from frames in time order; times in the result are the frames' own timestamps."""
+    cfg = cfg or ProposalConfig()
+    t, scores = frame_change_scores(frames, cfg)
+    if t.size < 4:
+        return []
+    return pick_boundaries(t, scores, cfg)
+
+
+# --------------------------------------------------------------------------- door passages
+
+
+@dataclass(frozen=True, slots=True)
+class DoorPassage:
+    """The laser scanner saw the robot pass through a narrow opening: at ``t`` (HAL clock, s, when
+    the axle is in it), ``width_m`` wide, its narrowest stretch ``depth_m`` of travel long."""
+
+    t: float
+    width_m: float
+    depth_m: float
+
+
+def side_widths(
+    scans: Iterable[Scan], sector_deg: tuple[float, float]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(times, free width across the robot) per scan: the nearest return to the left plus the
+    nearest to the right, each measured square to the heading, over beams ``sector_deg`` off it."""
+    lo, hi = (math.radians(a) for a in sector_deg)
+    times, widths = [], []
+    for scan in scans:
+        a = np.asarray(scan.angles)
+        r = np.asarray(scan.ranges)
+        left, right = (a > lo) & (a < hi), (a < -lo) & (a > -hi)
+        if not left.any() or not right.any():
+            continue
+        times.append(scan.timestamp)
+        widths.append(float((r[left] * np.sin(a[left])).min() + (r[right] * -np.sin(a[right])).min()))
+    return np.asarray(times, dtype=np.float64), np.asarray(widths, dtype=np.float64)
+
+
+def find_door_passages(
+    scan_t: npt.NDArray[np.float64],
+    widths: npt.NDArray[np.float64],
+    odom_t: npt.NDArray[np.float64],
+    odom_s: npt.NDArray[np.float64],
+    cfg: ProposalConfig,
+    bin_m: float = 0.05,
+) -> list[DoorPassage]:
+    """Door passages in a drive: along the travelled distance (``odom_s`` at ``odom_t``), stretches
+    where the free width across the robot is at most ``max_door_width_m``, short (at most
+    ``max_door_depth_m``: a door is a hole in a wall, a gap between racks is a corridor) and
+    wider by ``door_widening_m`` within 1.5 m before and after. Distance, not time: turning in
+    place or stopping in a doorway must not make the door longer."""
+    if scan_t.size < 3 or odom_t.size < 2 or odom_s[-1] - odom_s[0] < 3 * bin_m:
+        return []
+    s = np.interp(scan_t, odom_t, odom_s)
+    bins = np.floor((s - odom_s[0]) / bin_m).astype(int)
+    width = np.full(int(bins.max()) + 1, np.inf)
+    np.minimum.at(width, bins, widths)
+    seen = np.isfinite(width)
+    idx = np.arange(width.size)
+    width = np.interp(idx, idx[seen], width[seen])  # bins the robot crossed between two scans
+    reach = round(1.5 / bin_m)
+    out: list[DoorPassage] = []
+    k = 1
+    while k < width.size - 1:
+        if not (width[k] <= cfg.max_door_width_m and width[k] <= width[k - 1]):
+            k += 1
+            continue
+        a, b, least = k, k, float(width[k])
+        while a > 0 and width[a - 1] <= least + 0.1:
+            a -= 1
+            least = min(least, float(width[a]))
+        while b < width.size - 1 and width[b + 1] <= least + 0.1:
+            b += 1
+            least = min(least, float(width[b]))
+        before, after = width[max(0, a - reach) : a], width[b + 1 : b + 1 + reach]
+        depth = (b - a + 1) * bin_m
+        widens = before.size > 0 and after.size > 0
+        widens = widens and min(float(before.max()), float(after.max())) >= least + cfg.door_widening_m
+        if depth <= cfg.max_door_depth_m and least <= cfg.max_door_width_m and widens:
+            # The narrowest stretch is centred on the scanner; the axle gets there a bit later.
+            middle = odom_s[0] + (a + b + 1) / 2 * bin_m + cfg.scanner_ahead_m
+            out.append(DoorPassage(float(np.interp(middle, odom_s, odom_t)), least, depth))
+        k = b + 1
+    return out
+
+
+def _odometry_distance(reader: RecordingReader) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    samples = sorted((o.timestamp, o.x, o.y) for o in reader.odometry())
+    t = np.asarray([p[0] for p in samples], dtype=np.float64)
+    if t.size < 2:
+        return t, np.zeros(t.size)
+    xy = np.asarray([(p[1], p[2]) for p in samples], dtype=np.float64)
+    return t, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+
+
+def place_at_doors(
+    found: list[Boundary],
+    passages: Sequence[DoorPassage],
+    times: npt.NDArray[np.float64],
+    scores: npt.NDArray[np.float64],
+    odom: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]],
+    cfg: ProposalConfig,
+) -> list[Boundary]:
+    """Boundaries at the door passages around which the appearance changed, plus the appearance
+    boundaries that no such passage explains (a room change without a door keeps its peak).
+
+    The camera looks ahead: the next room fills the view while the robot lines up with the door,
+    seconds before it is through, and turns to its next goal just after. So an appearance peak from
+    ``camera_lead_m`` before a passage to ``door_after_m`` after it is that passage's, and the
+    passage's time is the boundary's."""
+    valid = scores[scores > 0]
+    if valid.size == 0 or not passages:
+        return found
+    threshold = max(cfg.min_score, cfg.passage_ratio * float(np.median(valid)))
+    odom_t, odom_s = odom
+
+    def window(t: float) -> tuple[float, float]:
+        # from camera_lead_m of travel before t to door_after_m after it, as times
+        s = float(np.interp(t, odom_t, odom_s))
+        ends = np.interp([s - cfg.camera_lead_m, s + cfg.door_after_m], odom_s, odom_t)
+        return float(ends[0]), max(float(ends[1]), t + 1.0)
+
+    doors: list[tuple[Boundary, tuple[float, float]]] = []
+    for p in passages:
+        if doors and p.t - doors[-1][0].t_s < 1.0:
+            continue  # the same doorway seen twice (backing up, dithering)
+        lo, hi = window(p.t)
+        around = scores[(times >= lo) & (times <= hi)]
+        evidence = float(around.max()) if around.size else 0.0
+        if evidence >= threshold:
+            doors.append((Boundary(p.t, evidence, 1.0 - threshold / evidence, "door"), (lo, hi)))
+    kept = [b for b in found if not any(lo <= b.t_s <= hi for _, (lo, hi) in doors)]
+    return sorted([d for d, _ in doors] + kept, key=lambda b: b.t_s)
 
 
 def propose_boundaries_scored(
     recording: RecordingReader | str | os.PathLike[str], cfg: ProposalConfig | None = None
 ) -> list[Boundary]:
-    """Proposed room changes of a recording, with scores; times from the recording's start."""
+    """Proposed room changes of a recording, with scores; times from the recording's start.
+
+    From the frames' appearance; where the recording has laser scans and odometry (and
+    ``cfg.door_passages``), each change that happened at a door is placed where the robot
+    passed the door (``place_at_doors``), not seconds earlier where the camera saw it.
+    """
     cfg = cfg or ProposalConfig()
     reader = recording if isinstance(recording, RecordingReader) else RecordingReader(recording)
     start = reader.start_s
     frames = reader.frames(reduce=cfg.reduce, with_depth=False, min_interval_s=cfg.sample_period_s)
-    found = propose_from_frames(frames, cfg)
-    return [Boundary(b.t_s - start, b.score, b.confidence) for b in found]
+    times, scores = frame_change_scores(frames, cfg)
+    found = pick_boundaries(times, scores, cfg) if times.size >= 4 else []
+    info = reader.info()
+    if cfg.door_passages and info.count(TOPIC_SCAN) and info.count(TOPIC_ODOM) and times.size >= 4:
+        odom = _odometry_distance(reader)
+        scan_t, widths = side_widths(reader.scans(), cfg.side_sector_deg)
+        passages = find_door_passages(scan_t, widths, *odom, cfg)
+        found = place_at_doors(found, passages, times, scores, odom, cfg)
+    return [Boundary(b.t_s - start, b.score, b.confidence, b.evidence) for b in found]
 
 
 def propose_boundaries(
@@ -442,18 +622,22 @@ def propose_boundaries(
 
 __all__ = [
     "Boundary",
+    "DoorPassage",
     "LabelError",
     "LabelSpan",
     "ProposalConfig",
     "RecordingError",
+    "find_door_passages",
     "format_span",
     "format_time",
     "parse_span",
     "parse_time",
+    "place_at_doors",
     "propose_boundaries",
     "propose_boundaries_scored",
     "propose_from_frames",
     "read_spans",
+    "side_widths",
     "spans_from_boundaries",
     "spans_from_labels",
     "validate_spans",
