@@ -1,13 +1,17 @@
 """Goal by image: the paper's goal image I_g -> its room r (Dijkstra's target) and a goal view.
 
 RoomNet on the single goal image (``classify_image``: both memories hold only that image) ranks
-the rooms; matching I_g against each room's stored images, in that order, *confirms* the first
-room whose best m_s reaches ``m_s_min``. Without RoomNet every room is matched and the best view
-wins. A room's images are those the mapping robot saw *in* it (exemplars and the transit images
-taken there, ``TopoMap.room_images``): a picture shows the place where it was taken, so a doorway
-view seen from the aisle is an aisle goal even though it shows the next room. An image that
-confirms no room is refused with ``GoalError`` naming the best candidate and its score, before
-the robot moves. A goal can also be a map image id (``goal_from_map_image``).
+the rooms; matching I_g against every room's stored images *confirms* the rooms whose best m_s
+reaches ``m_s_min``. The confirmed room with the best m_s is the goal room, unless other
+confirmed rooms match comparably well (``COMPARABLE``: look-alike aisles): then RoomNet's ranking
+picks among them. Matching discriminates better than one frame of RoomNet without its memories,
+but cannot tell twins apart. Without RoomNet the best view wins.
+
+A room's images are those the mapping robot saw *in* it (exemplars and the transit images taken
+there, ``TopoMap.room_images``): a picture shows the place where it was taken, so a doorway view
+seen from the aisle is an aisle goal even though it shows the next room. An image that confirms
+no room is refused with ``GoalError`` naming the best candidate and its score, before the robot
+moves. A goal can also be a map image id (``goal_from_map_image``).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ __all__ = [
 ]
 
 DEFAULT_M_S_MIN = 0.1  # navigator.goal_m_s_min's default
+COMPARABLE = 0.8  # rooms whose best m_s is at least this fraction of the best room's are a tie for RoomNet
 
 
 class GoalError(ValueError):
@@ -111,7 +116,7 @@ def resolve_goal(
         raise GoalError("the goal image has no features to match (blank, dark or badly blurred?)")
     ranking, probs = _ranking(image, topomap, perception)
     features: dict[str, Any] = {}  # image id -> the matcher's description, computed once
-    scores: list[RoomScore] = []
+    scores: list[RoomScore] = []  # in RoomNet's ranking (map order without RoomNet)
     for room in ranking:
         ids = [img.id for img in topomap.room_images(room)]
         if not ids:
@@ -122,10 +127,8 @@ def resolve_goal(
                 features[i] = matcher.describe(topomap.image(i))
         result = matcher.match_set(query, [features[i] for i in ids])
         scores.append(RoomScore(room, float(result.m_s), ids[result.best_index], probs.get(room)))
-        if perception is not None and scores[-1].m_s >= m_s_min:
-            break  # RoomNet's best-ranked room that matching confirms
-    best = scores[-1] if perception is not None else max(scores, key=lambda s: s.m_s)  # first on ties
-    if best.m_s < m_s_min or best.view is None:
+    confirmed = [s for s in scores if s.m_s >= m_s_min and s.view is not None]
+    if not confirmed:
         top = max(scores, key=lambda s: s.m_s)
         msg = (
             f"the goal image matches no room of the map: best candidate {top.room}"
@@ -135,6 +138,14 @@ def resolve_goal(
         )
         log.warning("goal_rejected", best_room=top.room, best_view=top.view, m_s=top.m_s, m_s_min=m_s_min)
         raise GoalError(msg)
+    best = max(confirmed, key=lambda s: s.m_s)  # the first on ties
+    if perception is not None:
+        # Matching discriminates; where rooms match comparably well (look-alike aisles), RoomNet's
+        # ranking picks among them.
+        best = next(s for s in confirmed if s.m_s >= COMPARABLE * best.m_s)
+        if best.room != scores[0].room:
+            log.info("goal_roomnet_overruled", roomnet_room=scores[0].room, room=best.room, m_s=best.m_s)
+    assert best.view is not None
     goal = Goal(best.room, best.view, best.m_s, "image", image, best.roomnet_p, tuple(scores))
     log.info(
         "goal_resolved",
