@@ -150,7 +150,7 @@ class TransitionRecord:
 class NavStatus:
     """The mission as the service reports it."""
 
-    time: float
+    time: float | None  # the last tick's time (None before the first tick)
     state: str
     reason: str  # why the navigator is in this state (the last transition's reason)
     since: float  # when it entered it
@@ -342,12 +342,18 @@ def render_states_markdown() -> str:
 
 
 class Navigator:
-    """The mission state machine over one map. One control loop owns it; not thread-safe."""
+    """The mission state machine over one map. One control loop owns it; not thread-safe.
+
+    transitions.Machine binds a method per trigger (``stop()``, ``cancel()``, ...) and
+    ``is_<state>()`` onto its model: drive the navigator through ``tick`` only, which sets up the
+    observation the guards read and names the trigger in the history.
+    """
 
     state: str  # set by transitions.Machine (the navigator is its model)
 
     def __init__(self, topomap: TopoMap, cfg: NavigatorConfig | None = None) -> None:
         self.topomap = topomap
+        self._rooms = frozenset(topomap.rooms)
         self.cfg = cfg or NavigatorConfig()
         self.history: deque[TransitionRecord] = deque(maxlen=self.cfg.history)
         self._now = -math.inf
@@ -413,6 +419,8 @@ class Navigator:
         for _ in range(_MAX_CHAIN):
             if not self._step():
                 break
+        else:
+            log.error("nav_chain_limit", state=self.state, t=now, last=list(self.history)[-_MAX_CHAIN:])
         if self.state in TRANSIENT_STATES:
             raise NavigatorError(f"tick ended in the momentary state {self.state}: no exit row passed")
         for name in sorted(self._pending):
@@ -457,7 +465,7 @@ class Navigator:
             return None
         if float(est.belief[est.room]) < self.cfg.belief_min:
             return None
-        return est.room_name if est.room_name in self.topomap.rooms else None
+        return est.room_name if est.room_name in self._rooms else None
 
     # -- callbacks
 
@@ -579,7 +587,7 @@ class Navigator:
         goal = self._obs.goal
         if "goal" not in self._pending or goal is None:
             return False
-        if goal.room not in self.topomap.rooms:
+        if goal.room not in self._rooms:
             self._pending.discard("goal")
             rooms = ", ".join(self.topomap.rooms)
             self._notify(f"goal refused: room {goal.room!r} is not in the map ({rooms})")
@@ -723,7 +731,7 @@ class Navigator:
     @property
     def status(self) -> NavStatus:
         return NavStatus(
-            time=self._now,
+            time=self._now if math.isfinite(self._now) else None,
             state=self.state,
             reason=self._reason,
             since=self._since,

@@ -648,6 +648,7 @@ def test_status_as_dict_is_json_ready() -> None:
     import json
 
     sim = Sim()
+    assert sim.nav.status.as_dict()["time"] is None  # before the first tick
     sim.to_seek("dock")
     d = sim.nav.status.as_dict()
     assert json.loads(json.dumps(d)) == d
