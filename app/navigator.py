@@ -302,6 +302,7 @@ TRANSITIONS: Final[list[dict[str, Any]]] = [
      "doc": "lost too often without reaching a target: stop and say so"},
 ]  # fmt: skip
 
+_REQUEST_OF: Final = {"stop": "stop", "cancel": "cancel", "new_goal": "goal", "resume": "resume"}
 _MACHINE_KEYS: Final = ("trigger", "source", "dest", "conditions", "unless", "before", "after", "prepare")
 _EPS: Final = 1e-6  # time sums of 0.1 s ticks fall short by rounding: a limit this close counts as met
 _MAX_CHAIN: Final = 8  # transitions in one tick; the longest real chain is 4 (e.g. lost -> init_rotate ...)
@@ -474,6 +475,7 @@ class Navigator:
 
     def _record(self) -> None:
         self._fired += 1
+        self._pending.discard(_REQUEST_OF.get(self._firing, ""))  # a request is acted on once
         reason = "; ".join(self._why) or self._firing
         dest = self.state
         self._reason = reason
@@ -501,7 +503,6 @@ class Navigator:
 
     def _adopt_goal(self) -> None:
         self._goal = self._obs.goal
-        self._pending.discard("goal")
         self._lost_count = 0
 
     def _place_at_evidence(self) -> None:
@@ -518,7 +519,6 @@ class Navigator:
     def on_enter_init_rotate(self) -> None:
         self._turned = 0.0
         self._plan, self._target, self._leg = (), None, 0
-        self._pending.discard("resume")
 
     def on_enter_seek_transit(self) -> None:
         edge = self._plan[self._leg]
