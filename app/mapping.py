@@ -82,6 +82,9 @@ class MappingConfig:
     min_sharpness:        frames need at least this variance of the Laplacian (gray 0-255)
     duplicate_similarity: thumbnails correlating at least this much are near-duplicates
     score_width:          frames are scored decoded to about this width (JPEG reduced decoding)
+    door_view_m:          an exemplar candidate facing a door of its room closer than this (by
+                          odometry: the pose at the crossing locates the door) looks into the next
+                          room; such views are exemplars only when a room has too few others
     max_image_width:      stored images are shrunk to this width (None: the recorded size)
     """
 
@@ -102,6 +105,7 @@ class MappingConfig:
     duplicate_similarity: float = 0.95
     score_width: int = 320
     max_image_width: int | None = None
+    door_view_m: float = 8.0
 
     def __post_init__(self) -> None:
         positive = ("approach_s", "exemplar_period_s", "score_width", "orb_features", "blur_window_s")
@@ -115,6 +119,7 @@ class MappingConfig:
             "sample_period_s",
             "min_keypoints",
             "min_sharpness",
+            "door_view_m",
         ):
             if getattr(self, name) < 0:
                 raise MappingError(f"MappingConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -250,6 +255,7 @@ class Candidate:
     approach_s: float | None = None
     approach_m: float | None = None
     in_window: bool = False  # exemplar candidate seen near a door (used only if nothing else)
+    faces_door: bool = False  # exemplar candidate looking at a door of its room (see door_view_m)
 
     @property
     def timestamp(self) -> float:
@@ -385,6 +391,7 @@ class RecordingScan:
     exemplars: dict[str, list[Candidate]] = field(default_factory=dict)
     odometry: Callable[[float], float] | None = None  # path length at a time, m
     centroids: dict[str, tuple[float, float]] = field(default_factory=dict)
+    faces_door: Callable[[float, str], bool] | None = None  # (time, room) -> looking at its door
 
     def cost_m(self, c: Crossing) -> float | None:
         return None if self.odometry is None else self.odometry(c.t_enter) - self.odometry(c.t_src_entry)
@@ -392,8 +399,8 @@ class RecordingScan:
 
 def _odometry_path(
     reader: RecordingReader,
-) -> tuple[Callable[[float], float] | None, list[tuple[float, float, float]]]:
-    samples = sorted(((o.timestamp, o.x, o.y) for o in reader.odometry()), key=lambda s: s[0])
+) -> tuple[Callable[[float], float] | None, list[tuple[float, float, float, float]]]:
+    samples = sorted(((o.timestamp, o.x, o.y, o.yaw) for o in reader.odometry()), key=lambda s: s[0])
     if len(samples) < 2:
         return None, samples
     t = np.array([s[0] for s in samples])
@@ -403,11 +410,11 @@ def _odometry_path(
 
 
 def _centroids(
-    runs: Sequence[Run], samples: Sequence[tuple[float, float, float]]
+    runs: Sequence[Run], samples: Sequence[tuple[float, float, float, float]]
 ) -> dict[str, tuple[float, float]]:
     acc: dict[str, list[tuple[float, float]]] = {}
     starts = [r.start for r in runs]
-    for t, x, y in samples:
+    for t, x, y, _ in samples:
         i = bisect.bisect_right(starts, t) - 1
         if i >= 0 and t <= runs[i].end:
             acc.setdefault(runs[i].room, []).append((x, y))
@@ -415,6 +422,41 @@ def _centroids(
         room: (float(np.mean([p[0] for p in pts])), float(np.mean([p[1] for p in pts])))
         for room, pts in acc.items()
     }
+
+
+def _door_view_test(
+    samples: Sequence[tuple[float, float, float, float]],
+    crossings: Sequence[Crossing],
+    camera: CameraModel,
+    cfg: MappingConfig,
+) -> Callable[[float, str], bool] | None:
+    """(time, room) -> True when the odometry pose then faces, within ``door_view_m``, a door of
+    that room: a crossing's pose in the same drive's odometry marks where the door is. Through an
+    open door the camera sees the next room: such a frame shows little of its own."""
+    if len(samples) < 2 or not crossings:
+        return None
+    t = np.array([s[0] for s in samples])
+    x, y, yaw = (np.array([s[k] for s in samples]) for k in (1, 2, 3))
+    doors = [
+        (float(np.interp(c.t_cross, t, x)), float(np.interp(c.t_cross, t, y)), (c.src, c.dst))
+        for c in crossings
+    ]
+    half_fov = math.atan2(camera.width / 2, camera.fx) if camera.fx > 0 else math.radians(30.0)
+
+    def faces(when: float, room: str) -> bool:
+        k = min(int(np.searchsorted(t, when)), t.size - 1)
+        px, py, heading = float(x[k]), float(y[k]), float(yaw[k])
+        for dx, dy, rooms in doors:
+            d = math.hypot(dx - px, dy - py)
+            if room not in rooms or not 1e-3 < d <= cfg.door_view_m:
+                continue
+            bearing = math.atan2(dy - py, dx - px) - heading
+            off = math.atan2(math.sin(bearing), math.cos(bearing))
+            if abs(off) <= half_fov + math.atan2(0.6, d):  # a door is about 1.2 m wide
+                return True
+        return False
+
+    return faces
 
 
 def _reduce_for(width: int, score_width: int) -> int:
@@ -454,6 +496,7 @@ def scan_recording(path: Path, cfg: MappingConfig, orb: cv2.ORB | None = None) -
     scan = RecordingScan(path, path.name, info.duration_s, camera, runs, crossings, [[] for _ in crossings])
     scan.odometry = odometry
     scan.centroids = _centroids(runs, samples)
+    scan.faces_door = _door_view_test(samples, crossings, camera, cfg)
     _score_frames(reader, scan, cfg, orb, _reduce_for(first.size[0], cfg.score_width))
     log.info(
         "recording_scanned",
@@ -492,8 +535,9 @@ def _score_frames(
             )
         if run is not None and wants_exemplar:
             last_exemplar[run.room] = t
+            faces = scan.faces_door is not None and scan.faces_door(t, run.room)
             scan.exemplars.setdefault(run.room, []).append(
-                Candidate(scan.name, ns, run.room, score, t, in_window=bool(windows))
+                Candidate(scan.name, ns, run.room, score, t, in_window=bool(windows), faces_door=faces)
             )
 
 
@@ -558,7 +602,11 @@ def _one_camera(scans: Sequence[RecordingScan]) -> CameraModel:
 def _choose_exemplars(room: str, scans: Sequence[RecordingScan], cfg: MappingConfig) -> list[Candidate]:
     pool = [c for s in scans for c in s.exemplars.get(room, [])]
     clear = [c for c in pool if not c.in_window]  # views near a door show the next room too
-    chosen = clear or pool
+    chosen: list[Candidate] = []
+    for recording in dict.fromkeys(c.recording for c in clear or pool):
+        # ... and so do views of a door from further in: only from a drive that has no others
+        mine = [c for c in clear or pool if c.recording == recording]
+        chosen += [c for c in mine if not c.faces_door] or mine
     # Key = rank over all stays, so the bins spread the exemplars over every visit and recording.
     ranked = [dataclasses.replace(c, key=float(i)) for i, c in enumerate(chosen)]
     return select_frames(ranked, cfg.exemplars_per_room, min(cfg.exemplars_per_room, 3), cfg)
