@@ -372,7 +372,9 @@ def _edge_table(
         (_MARGIN, top + 4),
         "Transit sets (E1, E2... as on the arrows): the images the robot looks for to cross each edge, in "
         "the order it sees them. Frame colour = the room it was seen in; | = the door; under each image: "
-        "its id and how far before (-) or after (+) the door it was seen (m by odometry, else s).",
+        "its id and how far before (-) or after (+) the door it was seen (m by odometry, else s). Cost: "
+        "time (and odometry path) from entering the first room to entering the second, median of the "
+        "crossings.",
         fonts.text,
         _INK,
     )
