@@ -15,8 +15,8 @@ import structlog
 
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
-# Chatty libraries: their debug output drowns the control loop's lines.
-_QUIET = {"can": logging.WARNING, "canopen": logging.WARNING, "transitions": logging.INFO}
+# Chatty libraries: their output drowns our own lines (the navigator logs every transition itself).
+_QUIET = {"can": logging.WARNING, "canopen": logging.WARNING, "transitions": logging.WARNING}
 
 
 def setup_logging(level: str = "info", fmt: str = "auto", stream: TextIO | None = None) -> None:
