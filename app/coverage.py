@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Final
 
-import networkx as nx
 import numpy as np
 import numpy.typing as npt
 
@@ -326,20 +325,42 @@ def _fit(
 
 
 def door_order(world: World, start_room: str, seed: int = 0) -> list[tuple[Doorway, str, str]]:
-    """(door, from, to) for every door in both directions: an Euler circuit from ``start_room``."""
+    """(door, from, to) for every door in both directions: an Euler circuit from ``start_room``.
+
+    Hierholzer's algorithm; the seed shuffles which unused door each room tries next.
+    """
     rng = np.random.default_rng(seed)
-    arcs = [(d, a, b) for d in world.doorways for a, b in (d.rooms, d.rooms[::-1])]
-    g: nx.MultiDiGraph[str] = nx.MultiDiGraph()
-    g.add_nodes_from(r.name for r in world.rooms)
-    for k in rng.permutation(len(arcs)):
-        d, a, b = arcs[int(k)]
-        g.add_edge(a, b, key=d.name)
-    if not nx.is_strongly_connected(g):
-        reach = next(c for c in nx.strongly_connected_components(g) if start_room in c)
-        cut = sorted(set(g) - set(reach))
+    unused: dict[str, list[tuple[Doorway, str]]] = {r.name: [] for r in world.rooms}
+    for d in world.doorways:
+        a, b = d.rooms
+        unused[a].append((d, b))
+        unused[b].append((d, a))
+    reached = {start_room}
+    frontier = [start_room]
+    while frontier:
+        room = frontier.pop()
+        for _, other in unused[room]:
+            if other not in reached:
+                reached.add(other)
+                frontier.append(other)
+    cut = sorted(set(unused) - reached)
+    if cut:
         raise CoverageError(f"{world.name}: rooms {', '.join(cut)} cannot be reached through doors")
-    doors = {d.name: d for d in world.doorways}
-    return [(doors[key], a, b) for a, b, key in nx.eulerian_circuit(g, source=start_room, keys=True)]
+    for room in unused:
+        unused[room] = [unused[room][int(k)] for k in rng.permutation(len(unused[room]))]
+    # Walk unused crossings until stuck; each dead end closes a sub-circuit, spliced in reverse.
+    stack: list[tuple[str, tuple[Doorway, str, str] | None]] = [(start_room, None)]
+    circuit: list[tuple[Doorway, str, str]] = []
+    while stack:
+        room, arc = stack[-1]
+        if unused[room]:
+            door, dst = unused[room].pop()
+            stack.append((dst, (door, room, dst)))
+        else:
+            stack.pop()
+            if arc is not None:
+                circuit.append(arc)
+    return circuit[::-1]
 
 
 # ------------------------------------------------------------------------------- look points
@@ -447,7 +468,7 @@ class RouteCheck:
     crossings: tuple[RouteCrossing, ...]
     rooms: tuple[str, ...]  # rooms in visiting order, deduplicated consecutive
     length_m: float
-    min_clearance_m: float  # least clearance of the footprint centre along the segments (grid, conservative)
+    min_clearance_m: float  # least clearance of the footprint centre along the segments
     problems: tuple[str, ...]  # footprint collisions, crossings away from doors
 
     def directions(self) -> set[tuple[str, str, str]]:
@@ -485,9 +506,9 @@ def check_route(
                 problems.append(f"turning at ({here[0]:.2f}, {here[1]:.2f}) hits something")
                 break
         n = max(1, math.ceil(math.dist(here, target) / step_m))
+        least = min(least, cmap.segment_clearance(here, target, step=step_m, exact=True))
         for k in range(1, n + 1):
             p = (here[0] + (target[0] - here[0]) * k / n, here[1] + (target[1] - here[1]) * k / n)
-            least = min(least, float(cmap.grid_clearance(np.array([p[0]]), np.array([p[1]]))[0]))
             if not world.footprint_free(Pose2D(p[0], p[1], heading)):
                 problems.append(
                     f"segment to ({target[0]:.2f}, {target[1]:.2f}) hits at ({p[0]:.2f}, {p[1]:.2f})"

@@ -308,7 +308,7 @@ def drive_route(
     route: Route,
     *,
     recorder: RecordingWriter | None = None,
-    camera_size: tuple[int, int] = DEFAULT_CAMERA_SIZE,
+    camera_size: tuple[int, int] | None = DEFAULT_CAMERA_SIZE,
     frame_period_s: float = DEFAULT_FRAME_PERIOD_S,
     control_period_s: float = DEFAULT_CONTROL_PERIOD_S,
     label_source: str = "sim",
@@ -320,6 +320,7 @@ def drive_route(
 ) -> DriveResult:
     """Drive ``route`` on a lock-step ``rig`` through the real drivers; record to ``recorder``.
 
+    ``camera_size=None`` drives without rendering (route checks: a tenth of the wall time).
     ``max_time_s`` (simulated) defaults to a generous bound from the route (its path at a
     quarter of ``speed_m_s``, plus its twist segments, plus a minute). See the module doc.
     """
@@ -327,21 +328,31 @@ def drive_route(
         raise ValueError("drive_route needs a lock-step rig (SimRig(realtime=False))")
     wall0 = time.perf_counter()
     result = DriveResult()
-    drive = rig.open_drive()
+    try:
+        drive = rig.open_drive()
+    except HalError as exc:  # e.g. a drive that does not answer at start-up
+        result.faults.append(f"drives did not open: {exc}")
+        result.stopped = f"drive fault: {result.faults[0]}"
+        log.error("sim_drive_fault", fault=result.faults[0])
+        return result
     lidar = rig.open_lidar()
-    camera = rig.open_camera(CameraConfig(backend="sim", width=camera_size[0], height=camera_size[1]))
+    camera = (
+        None
+        if camera_size is None
+        else rig.open_camera(CameraConfig(backend="sim", width=camera_size[0], height=camera_size[1]))
+    )
     try:
         loop = _DriveLoop(rig, drive, lidar, camera, recorder, result, label_source, on_crossing)
+        loop.steps_per_cycle = max(1, round(control_period_s / rig.sim.dt))
+        loop.steps_per_frame = max(1, round(frame_period_s / rig.sim.dt))
         if loop.enable():
-            steps_per_cycle = max(1, round(control_period_s / rig.sim.dt))
-            steps_per_frame = max(1, round(frame_period_s / rig.sim.dt))
             limit = max_time_s if max_time_s is not None else _time_bound(rig.pose, route, speed_m_s)
-            legs = _Legs(route, speed_m_s, turn_rad_s)
-            loop.run(legs, steps_per_cycle, steps_per_frame, limit, stop_on_collision)
-            loop.settle(steps_per_cycle, steps_per_frame)
+            loop.run(_Legs(route, speed_m_s, turn_rad_s), limit, stop_on_collision)
+            loop.settle()
     finally:
         for device in (camera, lidar, drive):
-            device.close()
+            if device is not None:
+                device.close()
         if recorder is not None:
             recorder.flush()
     result.wall_s = time.perf_counter() - wall0
@@ -393,6 +404,9 @@ class _DriveLoop:
         self.t0 = rig.now()
         self.distance0 = rig.sim.robot.distance_m
         self.collisions0 = rig.sim.collisions
+        self.step = 0
+        self.steps_per_cycle = 1
+        self.steps_per_frame = 1
 
     def enable(self) -> bool:
         """Enable both drives through the client (one controlword per cycle); False on failure."""
@@ -411,24 +425,18 @@ class _DriveLoop:
         self._fault(f"drives did not enable: {why}")
         return False
 
-    def run(
-        self, legs: _Legs, steps_per_cycle: int, steps_per_frame: int, limit_s: float, stop_on_collision: bool
-    ) -> None:
+    def run(self, legs: _Legs, limit_s: float, stop_on_collision: bool) -> None:
+        """Drive the legs, one control cycle every ``steps_per_cycle`` physics steps."""
         end = self.t0 + limit_s
-        step = 0
         while True:
-            now = self.rig.now()
-            if step % steps_per_cycle == 0:
-                twist = legs.twist(self.rig.pose, now)
+            if self.step % self.steps_per_cycle == 0:
+                twist = legs.twist(self.rig.pose, self.rig.now())
                 if legs.done:
                     self.result.completed = True
                     return
-                if not self._cycle(now, twist):
+                if not self._cycle(self.rig.now(), twist):
                     return
-            if step % steps_per_frame == 0:
-                self._frame()
-            self.rig.step()
-            step += 1
+            self._step()
             if self._collided() and stop_on_collision:
                 self._stop(f"collision with {self.result.contacts[-1]}")
                 return
@@ -436,17 +444,23 @@ class _DriveLoop:
                 self._stop(f"time-out: route not finished after {limit_s:.0f} s")
                 return
 
-    def settle(self, steps_per_cycle: int, steps_per_frame: int) -> None:
+    def settle(self) -> None:
         """Zero wheel speeds for ``SETTLE_S`` (recorded): the drive ends standing still."""
-        steps = round(SETTLE_S / self.rig.sim.dt)
-        for step in range(steps):
-            if step % steps_per_cycle == 0 and not self._cycle(self.rig.now(), Twist()):
+        stopped_by_contact = self.result.collisions > 0
+        for _ in range(round(SETTLE_S / self.rig.sim.dt)):
+            if self.step % self.steps_per_cycle == 0 and not self._cycle(self.rig.now(), Twist()):
                 break
-            if step % steps_per_frame == 0:
-                self._frame()
-            self.rig.step()
-            self._collided()
+            self._step()
+            if not stopped_by_contact:  # coming to rest against what stopped it is the same contact
+                self._collided()
         self._finish()
+
+    def _step(self) -> None:
+        """A frame when one is due, then one physics step."""
+        if self.step % self.steps_per_frame == 0:
+            self._frame()
+        self.rig.step()
+        self.step += 1
 
     def _cycle(self, now: float, twist: Twist) -> bool:
         """One control cycle: command, update (RPDOs out, TPDOs in), record; False on a fault."""
@@ -488,6 +502,8 @@ class _DriveLoop:
                 self.recorder.write_scan(scan)
 
     def _frame(self) -> None:
+        if self.camera is None:
+            return
         frame = self.camera.read()
         self._label(frame.timestamp)
         self.result.frames += 1
@@ -530,8 +546,9 @@ class _DriveLoop:
         return False
 
     def _fault(self, line: str) -> None:
-        self.result.faults.append(line)
-        log.error("sim_drive_fault", fault=line)
+        if line not in self.result.faults:  # the same fault seen again while coming to rest
+            self.result.faults.append(line)
+            log.error("sim_drive_fault", fault=line)
         self._stop(f"drive fault: {line}")
 
     def _stop(self, why: str) -> None:

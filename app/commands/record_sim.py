@@ -2,6 +2,7 @@
 
     roomnav record sim --world warehouse-8 [--variant V] [--start S] [--seed N] [--route FILE]
                        --out FILE.mcap [--size 320x240] [--trajectory FILE.json] [--save-route FILE.toml]
+                       [--json]
 
 The robot is driven through the real drivers (``app.sim_drive.drive_route``) along a coverage
 route (``app.coverage.coverage_route``: every room, every door both ways, a look-around per
@@ -17,9 +18,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.cli import EXIT_FAIL, CliError
+
+if TYPE_CHECKING:  # the simulator is imported only when `record sim` runs
+    from app.sim_drive import DriveResult
 
 DEFAULT_SLIP = 0.01  # 1 % of each wheel's rotation lost on average: odometry drifts, as on a robot
 DEFAULT_SLIP_STD = 0.005
@@ -47,6 +51,7 @@ def register_action(actions: argparse._SubParsersAction[argparse.ArgumentParser]
     p.add_argument("--trajectory", type=Path, default=None, help="write the true poses as JSON here")
     p.add_argument("--save-route", type=Path, default=None, help="write the route driven as TOML here")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    p.add_argument("--json", action="store_true", help="no progress; the summary as one JSON object")
     p.set_defaults(func=_cmd_sim)
 
 
@@ -93,7 +98,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     def progress(c: DoorCrossing) -> None:
         seen.add((c.door, c.src, c.dst))
         rooms.update((c.src, c.dst))
-        if not args.quiet:
+        if not (args.quiet or args.json):
             out.write(
                 f"  {c.t:7.1f} s  {c.src} -> {c.dst} ({c.door or 'no door!'})   rooms {len(rooms)}/"
                 f"{len(world.rooms)}, door directions {len(seen & doors)}/{len(doors)}\n"
@@ -112,7 +117,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     }
     slip_std = DEFAULT_SLIP_STD if args.slip > 0 else 0.0
     params = RobotParams.from_drive_config(DriveConfig(), slip=args.slip, slip_std=slip_std, seed=args.seed)
-    out.write(f"recording {route.name or args.route} -> {args.out}\n")
+    if not args.json:
+        out.write(f"recording {route.name or args.route} -> {args.out}\n")
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         if args.force:
@@ -144,11 +150,14 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             },
         )
     missing = sorted(f"{d}: {a} -> {b}" for d, a, b in doors - result.doors_crossed())
-    out.write(_summary(args.out, result, len(world.rooms), len(doors), missing) + "\n")
+    if args.json:
+        out.write(json.dumps(_summary_json(args.out, result, missing)) + "\n")
+    else:
+        out.write(_summary(args.out, result, len(world.rooms), len(doors), missing) + "\n")
     return 0 if result.ok else EXIT_FAIL
 
 
-def _summary(path: Path, r: Any, n_rooms: int, n_doors: int, missing: list[str]) -> str:
+def _summary(path: Path, r: DriveResult, n_rooms: int, n_doors: int, missing: list[str]) -> str:
     status = "OK" if r.ok else "FAILED"
     lines = [
         f"{status}: {path}",
@@ -165,6 +174,28 @@ def _summary(path: Path, r: Any, n_rooms: int, n_doors: int, missing: list[str])
     if r.stopped:
         lines.append(f"  stopped early: {r.stopped}")
     return "\n".join(lines)
+
+
+def _summary_json(path: Path, r: DriveResult, missing: list[str]) -> dict[str, Any]:
+    return {
+        "ok": r.ok,
+        "recording": str(path),
+        "completed": r.completed,
+        "stopped": r.stopped,
+        "duration_s": r.duration_s,
+        "wall_s": r.wall_s,
+        "distance_m": r.distance_m,
+        "odometry_distance_m": r.odometry_distance_m,
+        "odometry_error_m": r.odometry_error_m,
+        "rooms": r.rooms,
+        "crossings": [{"t": c.t, "src": c.src, "dst": c.dst, "door": c.door} for c in r.crossings],
+        "not_crossed": missing,
+        "frames": r.frames,
+        "scans": r.scans,
+        "collisions": r.collisions,
+        "contacts": r.contacts,
+        "faults": r.faults,
+    }
 
 
 def _save_json(path: Path, data: dict[str, Any]) -> None:
