@@ -27,6 +27,9 @@ if TYPE_CHECKING:  # the simulator is imported only when `record sim` runs
 
 DEFAULT_SLIP = 0.01  # 1 % of each wheel's rotation lost on average: odometry drifts, as on a robot
 DEFAULT_SLIP_STD = 0.005
+# Chunks of 5 s of simulated time: a fifth of the fsyncs of the robot's 1 s, and a crashed
+# simulation is simply run again.
+SIM_CHUNK_S = 5.0
 
 
 def register_action(actions: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -82,6 +85,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         raise CliError(f"{args.out}: already exists (use --force to replace it)")
     try:
         world = load_world(args.world, variant=args.variant)
+        start = world.start(args.start)
         route = (
             load_route(args.route) if args.route else coverage_route(world, start=args.start, seed=args.seed)
         )
@@ -91,7 +95,6 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         _save_route(args.save_route, route.to_dict())
     doors = {(d.name, a, b) for d in world.doorways for a, b in (d.rooms, d.rooms[::-1])}
     seen: set[tuple[str, str, str]] = set()
-    start = world.start(args.start)
     rooms = {world.room_at(start.x, start.y) or ""}
     out = sys.stdout
 
@@ -125,7 +128,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             args.out.unlink(missing_ok=True)
         with (
             SimRig(world, start=args.start, robot=params, seed=args.seed) as rig,
-            RecordingWriter(args.out, metadata=metadata) as recorder,
+            RecordingWriter(args.out, metadata=metadata, chunk_duration_s=SIM_CHUNK_S) as recorder,
         ):
             result = drive_route(
                 rig,
