@@ -215,7 +215,8 @@ def test_drives_without_dc_link_voltage_never_enable_a_reported_fault() -> None:
 
 
 def test_a_drive_that_does_not_answer_is_a_reported_fault() -> None:
-    with SimRig("warehouse-4", start="dock") as rig:
+    quick = DriveConfig(sdo_timeout_s=0.1)  # the client waits 4 SDO time-outs for a boot-up
+    with SimRig("warehouse-4", start="dock", drive=quick) as rig:
         rig.drives.left.inject_comm_loss()
         result = drive_route(rig, SPIN_AND_GO, camera_size=None)
     assert (
@@ -235,9 +236,9 @@ def test_a_route_that_takes_too_long_is_stopped() -> None:
 def test_same_seed_same_drive_to_the_bit(tmp_path: Path) -> None:
     def run(name: str) -> tuple[list[tuple[float, float, float, float]], list[bytes]]:
         params = RobotParams.from_drive_config(DriveConfig(), slip=0.02, slip_std=0.01, seed=5)
-        result, path = _record(tmp_path, THROUGH_DOCK_OFFICE, name, robot=params, seed=5)
+        result, path = _record(tmp_path, SPIN_AND_GO, name, robot=params, seed=5)
         frames = [f.color.tobytes() for f in RecordingReader(path).frames()]
-        return result.trajectory, frames[:: max(1, len(frames) // 5)]
+        return result.trajectory, frames
 
     assert run("a.mcap") == run("b.mcap")
 
