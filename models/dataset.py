@@ -168,8 +168,10 @@ def split_drives(drives: Sequence[Drive], val_fraction: float, seed: int) -> tup
 class AugmentConfig:
     """Site changes the model must survive: lighting, focus/motion blur, small shifts, occluders."""
 
-    brightness: float = 0.25  # +- fraction of full scale added
-    contrast: float = 0.3  # +- gain change
+    exposure: tuple[float, float] = (0.4, 1.3)  # multiplicative light level (log-uniform): dim halls
+    brightness: float = 0.15  # +- fraction of full scale added
+    contrast: float = 0.3  # +- gain change around the mean
+    colour: float = 0.06  # +- per-channel gain: the colour of the lights
     blur_p: float = 0.3
     blur_sigma: float = 1.5  # max Gaussian sigma, px at the input size
     crop_scale: float = 0.85  # smallest crop side as a fraction of the image (then resized back)
@@ -189,10 +191,13 @@ def augment(
     y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
     if ch != h or cw != w:
         out = cv2.resize(out[y0 : y0 + ch, x0 : x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
+    lo, hi = np.log(cfg.exposure[0]), np.log(cfg.exposure[1])
+    light = np.exp(rng.uniform(lo, hi)) * (1.0 + rng.uniform(-cfg.colour, cfg.colour, size=3))
+    f = out.astype(np.float32) * light.astype(np.float32)
     gain = 1.0 + rng.uniform(-cfg.contrast, cfg.contrast)
     offset = rng.uniform(-cfg.brightness, cfg.brightness) * 255.0
-    mean = out.mean()
-    f = (out.astype(np.float32) - mean) * gain + mean + offset
+    mean = f.mean()
+    f = (f - mean) * gain + mean + offset
     if rng.random() < cfg.blur_p:
         f = cv2.GaussianBlur(f, (0, 0), sigmaX=float(rng.uniform(0.4, cfg.blur_sigma)))
     if rng.random() < cfg.occlude_p:

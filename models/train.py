@@ -86,7 +86,7 @@ class TrainConfig:
     val_fraction: float = 0.2
     seed: int = 0
     threads: int = 2
-    backbone_epochs: int = 8
+    backbone_epochs: int = 12
     head_epochs: int = 15
     batch_size: int = 64
     lr_backbone: float = 3e-3

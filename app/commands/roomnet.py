@@ -61,7 +61,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     t.add_argument("--finetune", action="store_true", help="vgg16: train the backbone too (paper: frozen)")
     t.add_argument("--input-size", type=_size, default=None, metavar="HxW", help="e.g. 120x160 or 224x224")
-    t.add_argument("--epochs", type=int, default=None, help="backbone epochs (8)")
+    t.add_argument("--epochs", type=int, default=None, help="backbone epochs (12)")
     t.add_argument("--head-epochs", type=int, default=None, help="head epochs (15)")
     t.add_argument("--batch-size", type=int, default=None)
     t.add_argument("--feature-copies", type=int, default=None, help="augmented feature copies per frame (2)")
