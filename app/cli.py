@@ -72,9 +72,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     cfg = _config(args)
     _setup_logs(cfg, args)
-    from app import hal_demo
+    if args.hal:
+        from app import hal_demo
 
-    return hal_demo.main(cfg, duration_s=args.duration, out_dir=Path(args.out))
+        return hal_demo.main(cfg, duration_s=args.duration, out_dir=Path(args.out))
+    from app import demo
+
+    return demo.main(cfg, variant=args.variant, out_dir=Path(args.out), max_time_s=args.max_time)
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
@@ -122,8 +126,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
     b.set_defaults(func=_cmd_bench, quiet_logs=True)
 
-    m = with_config(sub.add_parser("demo", help="the demo: the hardware layer against its emulators"))
-    m.add_argument("--duration", type=float, default=3.0)
+    m = with_config(sub.add_parser("demo", help="the demo mission in the simulated warehouse-4"))
+    m.add_argument("--variant", default=None, help="a changed scene: moved, obstacles, covered, dim")
+    m.add_argument("--max-time", type=float, default=300.0, help="simulated seconds before giving up")
+    m.add_argument("--hal", action="store_true", help="the hardware-layer demo instead")
+    m.add_argument("--duration", type=float, default=3.0, help="--hal: seconds")
     m.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
     m.set_defaults(func=_cmd_demo, quiet_logs=True)
 

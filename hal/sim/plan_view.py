@@ -13,7 +13,7 @@ from __future__ import annotations
 import itertools
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +94,11 @@ class _Canvas:
         left = (tip[0] - head * math.cos(pose.yaw - 0.5), tip[1] - head * math.sin(pose.yaw - 0.5))
         right = (tip[0] - head * math.cos(pose.yaw + 0.5), tip[1] - head * math.sin(pose.yaw + 0.5))
         self.polygon([tip, left, right], colour)
+
+
+def world_to_pixels(world: World, max_width_px: int = 1200) -> Callable[[float, float], tuple[float, float]]:
+    """The world -> pixel mapping ``plan_image`` uses at this width, to draw on top of a plan."""
+    return _Canvas(world, max_width_px).px
 
 
 def plan_image(

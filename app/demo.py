@@ -1,0 +1,123 @@
+"""`roomnav demo`: a whole mission in the simulated warehouse-4, given only a picture of the goal.
+
+The robot starts in the loading dock; the goal is a picture of the packing room from the shipped
+map. It runs init_rotate, classify, plan, seek transit, reached ... goal reached through the real
+drivers (CiA-402 client on a virtual CAN bus, S300 reader on telegram bytes, the interlock in
+front of the drives), printing every state change, then writes a top-down trajectory PNG with
+the states coloured and a JSON-lines log of the mission.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from PIL import ImageDraw
+
+from app.config import Config
+from app.mission import CycleReport, MissionResult, run_sim_mission
+
+DEMO_MAPS = Path(__file__).resolve().parent / "demo_maps"
+DEMO_WORLD = "warehouse-4"
+DEMO_START = "dock"
+DEMO_GOAL_ROOM = "packing"
+
+STATE_COLOURS: dict[str, tuple[int, int, int]] = {
+    "init_rotate": (128, 0, 160),
+    "classify": (200, 120, 0),
+    "seek_transit": (0, 90, 220),
+    "approach_goal": (0, 160, 60),
+    "goal_reached": (0, 120, 0),
+    "fault": (220, 0, 0),
+    "lost": (240, 60, 140),
+    "stopped": (80, 80, 80),
+    "idle": (150, 150, 150),
+}
+
+
+def demo_map_dir(world: str = DEMO_WORLD) -> Path:
+    return DEMO_MAPS / world
+
+
+def goal_image_for(map_dir: Path, room: str) -> str:
+    """The goal picture: the first exemplar of ``room`` in the shipped map."""
+    doc = json.loads((map_dir / "map.json").read_text())
+    for r in doc["rooms"]:
+        if r["name"] == room and r["exemplars"]:
+            return str(r["exemplars"][0])
+    raise ValueError(f"{map_dir}: room {room!r} has no exemplar image")
+
+
+def _say(text: str) -> None:
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def draw_trajectory(result: MissionResult, world_name: str, variant: str | None, out_png: Path) -> None:
+    from hal.sim.plan_view import plan_image, save_png, world_to_pixels
+    from hal.sim.world import load_world
+
+    world = load_world(world_name, variant=variant) if variant else load_world(world_name)
+    title = f"roomnav demo: {world_name}{' / ' + variant if variant else ''}, goal room {result.goal_room}"
+    image = plan_image(world, title=title)
+    px = world_to_pixels(world)
+    draw = ImageDraw.Draw(image)
+    for (_, xa, ya, state), (_, xb, yb, _) in zip(result.trajectory, result.trajectory[1:], strict=False):
+        draw.line([px(xa, ya), px(xb, yb)], fill=STATE_COLOURS.get(state, (0, 0, 0)), width=5)
+    x, y = 10, image.height - 24
+    for state in dict.fromkeys(s for *_, s in result.trajectory):
+        draw.rectangle([x, y, x + 18, y + 12], fill=STATE_COLOURS.get(state, (0, 0, 0)))
+        draw.text((x + 22, y), state, fill=(0, 0, 0))
+        x += 30 + 7 * len(state)
+    save_png(image, out_png)
+
+
+def main(cfg: Config, *, variant: str | None, out_dir: Path, max_time_s: float = 300.0) -> int:
+    map_dir = demo_map_dir()
+    if not (map_dir / "map.json").is_file():
+        _say(f"roomnav demo: the shipped demo map is missing ({map_dir}); see README 'Rebuild the demo map'")
+        return 2
+    goal_id = goal_image_for(map_dir, DEMO_GOAL_ROOM)
+    _say(
+        f"roomnav demo: {DEMO_WORLD}{' (' + variant + ')' if variant else ''}, start in the {DEMO_START}, "
+        f"goal: picture {goal_id} of the {DEMO_GOAL_ROOM} room"
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    last = {"state": "", "room": ""}
+
+    def progress(r: CycleReport) -> None:
+        if r.state != last["state"]:
+            _say(f"[{r.now:6.1f} s] {r.state:13s} {r.reason}")
+            last["state"] = r.state
+        elif r.room != last["room"] and r.room:
+            _say(f"[{r.now:6.1f} s]   RoomNet: {r.room}  (m_s {r.m_s:.2f})")
+        last["room"] = r.room
+
+    result = run_sim_mission(
+        cfg,
+        map_dir,
+        world=DEMO_WORLD,
+        variant=variant,
+        start=DEMO_START,
+        goal_image_id=goal_id,
+        max_time_s=max_time_s,
+        on_cycle=progress,
+    )
+    png = out_dir / "trajectory.png"
+    draw_trajectory(result, DEMO_WORLD, variant, png)
+    log_path = out_dir / "mission.jsonl"
+    with log_path.open("w") as f:
+        for t, src, dst, trigger, reason in result.transitions:
+            f.write(json.dumps({"t": t, "from": src, "to": dst, "trigger": trigger, "reason": reason}) + "\n")
+    ticks = sorted(result.tick_ms)
+    p95 = ticks[int(0.95 * (len(ticks) - 1))] if ticks else float("nan")
+    _say(
+        f"{'GOAL REACHED' if result.success else 'FAILED'}: {result.final_state} in room "
+        f"{result.final_room or '-'} after {result.sim_time_s:.1f} s simulated, "
+        f"path {result.path_length_m:.1f} m, collisions {result.collisions}, "
+        f"interlock stops {result.interlock_stops}, replans {result.replans}, "
+        f"control tick p95 {p95:.1f} ms"
+    )
+    _say(f"wrote {png} and {log_path}")
+    return 0 if result.success else 1
