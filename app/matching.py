@@ -162,12 +162,14 @@ class FeatureMatcher:
         keep = mask.ravel().astype(bool)
         q, r = q[keep], r[keep]
         inliers = int(keep.sum())
+        if inliers == 0:
+            return _no_match(n_query)
         m_s = inliers / n_query  # paper eq. (2): verified matches / keypoints detected in the query
-        half_w = 0.5 * query.width
-        cx = half_w
+        cx = half_w = 0.5 * query.width
         scale = _scale_ratio(q, r)
         s = 1.0 if math.isnan(scale) else scale
-        target = float(np.median((q[:, 0] - cx) - s * (r[:, 0] - cx))) / half_w if inliers else math.nan
+        # where the reference's centre lies in the query, under x_q - cx = s (x_r - cx) + t
+        target = float(np.median((q[:, 0] - cx) - s * (r[:, 0] - cx))) / half_w
         return MatchResult(
             m_s=float(m_s),
             inliers=inliers,

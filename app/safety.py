@@ -371,7 +371,7 @@ class SafetyInterlock:
         zone_limit = max_speed_for(self._view.free_ahead_m - self.cfg.zone_hysteresis_m, self.cfg)
         if v > zone_limit:
             v = zone_limit
-            kinds.append(f"stop zone ({self._view.free_ahead_m:.2f} m free)")
+            kinds.append("stop zone")
         if v < -self.cfg.max_reverse_m_s:
             v = -self.cfg.max_reverse_m_s
             kinds.append("reversing blind")
@@ -380,7 +380,7 @@ class SafetyInterlock:
             w_max = abs(v) / turning_radius(self.cfg)
             if abs(w) > w_max:
                 w = math.copysign(w_max, w)
-                kinds.append(f"no turn in place (echo {self._view.nearest_turn_m:.2f} m from the axle)")
+                kinds.append("no turn in place")
         self._note_limit(", ".join(kinds))
         self._command_twist = Twist(v, w)
         if not kinds:
@@ -388,11 +388,14 @@ class SafetyInterlock:
         return self._kin.to_wheels(Twist(v, w))
 
     def _note_limit(self, kind: str) -> None:
+        """Count limited commands; log when the kind of limit changes (not every command)."""
         if kind:
             self._limited += 1
         if kind != self._limit_kind:
             if kind:
-                log.info("safety_limit", limit=kind)
+                view = self._view
+                free = None if view is None or math.isinf(view.free_ahead_m) else round(view.free_ahead_m, 2)
+                log.info("safety_limit", limit=kind, free_ahead_m=free)
             else:
                 log.info("safety_limit_lifted", was=self._limit_kind)
             self._limit_kind = kind

@@ -55,7 +55,7 @@ def test_score_of_frame_0_falls_as_the_gap_grows(
     matcher = FeatureMatcher()
     scores = [matcher.match(feats[0], feats[k]).m_s for k in range(1, 17)]
     gaps = [times[k] - times[0] for k in range(1, 17)]
-    # Measured: 0.599 0.432 0.126 0.037 0.022 0.011, then 0 from a 7 s gap on.
+    # Measured: 0.593 0.424 0.118 0.032 0.027 0.015 0.013 for gaps of 1..7 s, then 0 from 8 s on.
     assert spearman(gaps, scores) < -0.85
     assert scores[0] > 0.4 and scores[0] - scores[-1] > 0.4
     assert all(later <= earlier + 0.01 for earlier, later in itertools.pairwise(scores))

@@ -453,13 +453,21 @@ def run_latency(
 
 
 def main(cfg: Config, quick: bool = False) -> str:
-    """``roomnav bench safety``: p50 / p99 stop latency, under load and idle, in one run."""
+    """``roomnav bench safety``: stop latency idle, with the perception loop, and oversubscribed."""
     events = 30 if quick else 200
-    safety = replace(cfg.safety, hold_s=0.06)
+    safety = replace(cfg.safety, hold_s=0.06)  # a short hold: more events per second, same stop path
+    cores = os.cpu_count() or 2
     rows = []
-    for load in (True, False):
-        result = run_latency(events, load=load, safety=safety)
+    for name, load, hogs in (
+        ("idle", False, 0),
+        ("perception loop", True, 0),
+        ("perception + hogs", True, cores),
+    ):
+        result = run_latency(events, load=load, hogs=hogs, safety=safety)
         seconds = [ms / 1e3 for ms in result.latencies_ms]
-        note = f"n={len(seconds)}, missed {result.missed}, load: {result.load}, p99 {result.p99:.2f} ms"
-        rows.append(row_ms(f"interlock stop latency ({'loaded' if load else 'idle'})", seconds, note))
-    return render("roomnav bench safety: telegram last byte -> stop RPDO on the bus", rows)
+        worst = max(result.latencies_ms, default=float("nan"))
+        note = f"n={len(seconds)} missed={result.missed} p99={result.p99:.2f} max={worst:.2f} ms"
+        note += f"; {result.load}"
+        rows.append(row_ms(f"interlock stop latency, {name}", seconds, note))
+    title = "roomnav bench safety: telegram last byte -> first stop RPDO on the bus (p99 in the note)"
+    return render(title, rows)
