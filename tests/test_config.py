@@ -103,3 +103,8 @@ def test_cli_rejects_a_bad_key_in_one_line(tmp_path: Path, capsys: pytest.Captur
     assert main(["config", "check", str(p)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "drive.chanel" in err[0] and str(p) in err[0]
+
+
+def test_the_robots_example_config_is_valid() -> None:
+    cfg = load_config(REPO / "systemd" / "roomnav.toml", environ={})
+    assert (cfg.drive.interface, cfg.drive.channel, cfg.lidar.backend) == ("socketcan", "can0", "s300")
