@@ -6,8 +6,8 @@ each with its own transit set) and see each room from all sides (RoomNet trainin
 
 1. **Door order.** Every doorway gives two directed crossings; the directed multigraph of the
    rooms is then balanced (in = out everywhere), so an Euler circuit from the start room crosses
-   every door exactly once in each direction and ends where it began. The seed shuffles the
-   order the circuit is built in, so different seeds give different door orders.
+   every door exactly once in each direction and ends where it began (Hierholzer's algorithm).
+   The seed shuffles the order in which each room tries its doors: other seeds, other orders.
 2. **Crossings.** Each door is crossed straight along its normal: a waypoint ``far`` (up to 2 m)
    in front of the door on the source side, where the robot lines up, then one ``exit`` point
    (about 1 m) behind it. The line is shifted along the door to where it is clearest (a variant's

@@ -39,9 +39,11 @@ from hal.sim.geometry import Pose2D, wrap_angle
 from hal.sim.robot import WaypointFollower
 from hal.types import HalError, HalTimeout, Twist, WheelState
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # the simulator itself is the caller's import: route files need no MuJoCo
     from app.recording import RecordingWriter
-    from hal.sim.rig import SimRig
+    from hal.cia402 import Cia402DriveBase
+    from hal.sick_s300 import S300Reader
+    from hal.sim.rig import SimCamera, SimRig
 
 log = get_logger(__name__)
 
@@ -320,7 +322,7 @@ def drive_route(
 ) -> DriveResult:
     """Drive ``route`` on a lock-step ``rig`` through the real drivers; record to ``recorder``.
 
-    ``camera_size=None`` drives without rendering (route checks: a tenth of the wall time).
+    ``camera_size=None`` drives without rendering (route checks: about half the wall time).
     ``max_time_s`` (simulated) defaults to a generous bound from the route (its path at a
     quarter of ``speed_m_s``, plus its twist segments, plus a minute). See the module doc.
     """
@@ -349,6 +351,7 @@ def drive_route(
             limit = max_time_s if max_time_s is not None else _time_bound(rig.pose, route, speed_m_s)
             loop.run(_Legs(route, speed_m_s, turn_rad_s), limit, stop_on_collision)
             loop.settle()
+        loop.finish()
     finally:
         for device in (camera, lidar, drive):
             if device is not None:
@@ -385,9 +388,9 @@ class _DriveLoop:
     def __init__(
         self,
         rig: SimRig,
-        drive: Any,
-        lidar: Any,
-        camera: Any,
+        drive: Cia402DriveBase,
+        lidar: S300Reader,
+        camera: SimCamera | None,
         recorder: RecordingWriter | None,
         result: DriveResult,
         label_source: str,
@@ -453,7 +456,6 @@ class _DriveLoop:
             self._step()
             if not stopped_by_contact:  # coming to rest against what stopped it is the same contact
                 self._collided()
-        self._finish()
 
     def _step(self) -> None:
         """A frame when one is due, then one physics step."""
@@ -556,7 +558,8 @@ class _DriveLoop:
             self.result.stopped = why
         self.drive.stop()
 
-    def _finish(self) -> None:
+    def finish(self) -> None:
+        """The totals of the drive, however it ended."""
         r = self.result
         r.duration_s = self.rig.now() - self.t0
         r.distance_m = self.rig.sim.robot.distance_m - self.distance0
