@@ -81,6 +81,7 @@ class PolicyConfig:
     c_o: float = 1.1  # C_o: reached when v < 0 and m_s * C_t < C_o (m_s < C_o/(l+1) in one room)
     gradient_window_s: float = 1.5  # v is the least-squares slope of m_s over this much history
     reached_confirm: int = 2  # consecutive predictions the reached rule must hold for
+    reach_min_peak: float = 0.0  # reached only once m_s has peaked at least this high (0: the paper's rule)
     lost_timeout_s: float = 5.0  # identified, then m_s <= m_s0 this long without reached -> lost
     camera_hfov_deg: float = 69.0  # horizontal field of view of the query camera (D435i colour)
     heading_gain: float = 1.2  # w = -heading_gain * bearing of the target view (1/s)

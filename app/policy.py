@@ -94,6 +94,7 @@ class ScoreTracker:
         self.state = TargetState.UNSEEN
         self._confirm = 0
         self._last_above: float | None = None
+        self._peak = 0.0
         self.identified_at: float | None = None
         self.reached_at: float | None = None
 
@@ -104,6 +105,7 @@ class ScoreTracker:
         self.state = TargetState.UNSEEN
         self._confirm = 0
         self._last_above = None
+        self._peak = 0.0
         self.identified_at = None
         self.reached_at = None
 
@@ -161,8 +163,11 @@ class ScoreTracker:
             return ""
         if self.state is not TargetState.IDENTIFIED:
             return ""  # reached stays reached until the navigator resets for the next target
-        # paper: reached when v turns negative and m_s * C_t drops below C_o
-        if v < 0 and product < cfg.c_o:
+        self._peak = max(self._peak, m_s)
+        # paper: reached when v turns negative and m_s * C_t drops below C_o. A transit first
+        # identified from across a room scores low all along; reach_min_peak asks that the robot
+        # came close to it (the score peaked) before a falling score can mean "passed it".
+        if v < 0 and product < cfg.c_o and self._peak >= cfg.reach_min_peak:
             self._confirm += 1
         else:
             self._confirm = 0

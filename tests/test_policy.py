@@ -294,3 +294,16 @@ def test_goal_rule_conditions() -> None:
     decisions = [rule.update(0.3 + 0.1 * k, match(0.5, scale=1.02)) for k in range(3)]
     assert [d.at_goal for d in decisions] == [False, False, True]
     assert not rule.update(1.0, match(0.5, scale=math.nan)).at_goal  # unknown scale never stops
+
+
+def test_reach_min_peak_keeps_a_far_off_transit_from_being_reached_early() -> None:
+    """Identified from across a room (low m_s all along): a falling score is not 'passed it'."""
+    from app.config import PolicyConfig
+    from app.policy import ScoreTracker, TargetState
+
+    far = [0.03, 0.04, 0.035, 0.03, 0.025, 0.02, 0.022, 0.021]
+    for peak, expect in ((0.0, TargetState.REACHED), (0.15, TargetState.IDENTIFIED)):
+        tracker = ScoreTracker(PolicyConfig(m_s0=0.02, reach_min_peak=peak))
+        for i, m_s in enumerate(far):
+            tracker.update(0.5 * i, m_s, room=0)
+        assert tracker.state is expect
