@@ -78,7 +78,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return hal_demo.main(cfg, duration_s=args.duration, out_dir=Path(args.out))
     from app import demo
 
-    return demo.main(cfg, variant=args.variant, out_dir=Path(args.out), max_time_s=args.max_time)
+    # Without --config the demo uses its map's own site tuning.
+    site_cfg = cfg if args.config is not None else None
+    return demo.main(site_cfg, variant=args.variant, out_dir=Path(args.out), max_time_s=args.max_time)
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
@@ -128,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     m = with_config(sub.add_parser("demo", help="the demo mission in the simulated warehouse-4"))
     m.add_argument("--variant", default=None, help="a changed scene: moved, obstacles, covered, dim")
-    m.add_argument("--max-time", type=float, default=300.0, help="simulated seconds before giving up")
+    m.add_argument("--max-time", type=float, default=600.0, help="simulated seconds before giving up")
     m.add_argument("--hal", action="store_true", help="the hardware-layer demo instead")
     m.add_argument("--duration", type=float, default=3.0, help="--hal: seconds")
     m.add_argument("--out", default="out/demo", help="folder for the demo's outputs")

@@ -73,8 +73,18 @@ def draw_trajectory(result: MissionResult, world_name: str, variant: str | None,
     save_png(image, out_png)
 
 
-def main(cfg: Config, *, variant: str | None, out_dir: Path, max_time_s: float = 300.0) -> int:
+def demo_config(map_dir: Path) -> Config:
+    """The demo map's own site tuning (``roomnav.toml`` beside its map.json)."""
+    from app.config import load_config
+
+    site = map_dir / "roomnav.toml"
+    return load_config(site if site.is_file() else None)
+
+
+def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: float = 600.0) -> int:
     map_dir = demo_map_dir()
+    if cfg is None:
+        cfg = demo_config(map_dir)
     if not (map_dir / "map.json").is_file():
         _say(f"roomnav demo: the shipped demo map is missing ({map_dir}); see README 'Rebuild the demo map'")
         return 2
