@@ -267,7 +267,9 @@ def run_sim_mission(
     from hal.sim.rig import SimRig, wait_until
 
     topomap = load_map(map_dir)
-    perception = Perception.load(map_dir, threads=2)
+    # One onnxruntime thread: two threads may sum in another order from run to run, and a lock-step
+    # mission must be repeatable.
+    perception = Perception.load(map_dir, threads=1)
     goal = goal_from_map_image(topomap, goal_image_id)
     with SimRig(world, variant=variant, start=start, seed=seed) as rig:
         kin = DiffDrive.from_config(rig.drive_cfg)
