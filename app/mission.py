@@ -35,6 +35,12 @@ from hal.diffdrive import DiffDrive
 from hal.types import Camera, HalTimeout, Lidar, Scan, Twist
 
 log = get_logger(__name__)
+# Stuck detection while seeking (cycles at the 10 Hz control rate).
+STUCK_SPEED = 0.02  # m/s: slower than this counts as standing
+STUCK_TURN = 0.05  # rad/s
+STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
+BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
+TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +95,7 @@ class ControlLoop:
         self._goal_features: ImageFeatures | None = None
         self._last_bearing: float | None = None
         self._pending: dict[str, Any] = {}
+        self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
 
     # ------------------------------------------------------------------------- requests
 
@@ -221,7 +228,21 @@ class ControlLoop:
 
     def _avoid(self, scan: Scan, desired: Twist) -> Twist:
         result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
-        return result.twist
+        twist = result.twist
+        # Stuck: the policy wants to go, avoidance keeps the robot standing (an obstacle between it
+        # and the target view). Back off slowly, then turn toward avoidance's open heading, so the
+        # next cycles see a way round instead of standing still until the leg time-out.
+        if desired.linear > 0 and abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN:
+            self._stuck += 1
+        else:
+            self._stuck = 0
+        if self._stuck >= STUCK_CYCLES:
+            phase = (self._stuck - STUCK_CYCLES) % (BACK_OFF_CYCLES + TURN_CYCLES)
+            if phase < BACK_OFF_CYCLES:
+                return Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+            side = 1.0 if result.heading_rad >= 0 else -1.0
+            return Twist(0.0, side * self.cfg.navigator.rotate_rad_s)
+        return twist
 
 
 # ------------------------------------------------------------------------------ sim mission
