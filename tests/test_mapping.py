@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from _synthetic import wall_texture
 
 from app.labels import LabelSpan
 from app.mapping import (
@@ -47,26 +48,7 @@ KINDS = {"dock": "stripes", "aisle": "checker", "office": "tum", "storage": "bri
 
 def _wall(kind: str, rng: np.random.Generator) -> np.ndarray:
     """A long wall of one style with unique decals (so no two views are alike)."""
-    cw, ch = 2400, 300
-    img = np.zeros((ch, cw, 3), np.uint8)
-    yy, xx = np.mgrid[0:ch, 0:cw]
-    if kind == "stripes":
-        band = (((xx + yy * 0.6) // 24) % 2).astype(bool)
-        img[band], img[~band] = (30, 70, 170), (230, 230, 240)
-    elif kind == "checker":
-        cell = ((xx // 40 + yy // 40) % 2).astype(bool)
-        img[cell], img[~cell] = (40, 150, 60), (235, 215, 50)
-    elif kind == "bricks":
-        img[:] = (150, 55, 35)
-        for r in range(0, ch, 30):
-            cv2.line(img, (0, r), (cw, r), (210, 200, 185), 3)
-            for c in range(0 if (r // 30) % 2 == 0 else 35, cw, 70):
-                cv2.line(img, (c, r), (c, r + 30), (210, 200, 185), 3)
-    for _ in range(120):
-        x, y = int(rng.integers(0, cw)), int(rng.integers(0, ch))
-        colour = tuple(int(v) for v in rng.integers(0, 255, 3))
-        cv2.circle(img, (x, y), int(rng.integers(3, 12)), colour, -1)
-    return img
+    return wall_texture(kind, rng, width=2400, decals=120)
 
 
 class World:
