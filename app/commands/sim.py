@@ -140,21 +140,25 @@ def _keys_now() -> str:
 
 
 def _cmd_teleop(args: argparse.Namespace) -> int:
+    from app.config import Config
+    from app.safety import SafetyInterlock
     from hal.diffdrive import DiffDrive
     from hal.sim.rig import SimRig
-    from hal.types import HalTimeout, Twist
+    from hal.types import Twist
 
     out = sys.stdout
     out.write(
         "roomnav sim teleop: w/s faster/slower, a/d turn left/right, space stop, q quit\n"
-        "(the robot stops by itself when something enters the scanner's protective field)\n"
+        "(the LiDAR interlock stops the robot when something enters the protective field)\n"
     )
     v = w = 0.0
     with SimRig(args.world, variant=args.variant, start=args.start, realtime=True) as rig:
-        drive = rig.open_drive()
-        lidar = rig.open_lidar()
         kin = DiffDrive.from_config(rig.drive_cfg)
+        lidar = rig.open_lidar()
+        # The same interlock as the robot's, on its own thread: every key press passes it.
+        drive = SafetyInterlock(rig.open_drive(), lidar, Config().safety, kinematics=kin)
         rig.start()
+        drive.start()
         drive.enable()
         t_end = time.monotonic() + args.max_time if args.max_time else float("inf")
         last_status = 0.0
@@ -170,12 +174,7 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
                     w = min(MAX_TURN, w + TURN_STEP) if k == "a" else w
                     w = max(-MAX_TURN, w - TURN_STEP) if k == "d" else w
                     v, w = (0.0, 0.0) if k == " " else (v, w)
-                try:
-                    scan = lidar.read(timeout=0.2)
-                except HalTimeout:
-                    scan = None
-                if scan is not None and scan.protective_field and v > 0:
-                    v = 0.0  # a stand-in for the interlock until the navigation stack drives this
+                scan = lidar.latest()
                 drive.command(*kin.to_wheels(Twist(v, w)))
                 state = drive.update(time.monotonic())
                 now = time.monotonic()
@@ -190,11 +189,13 @@ def _cmd_teleop(args: argparse.Namespace) -> int:
                     out.write(
                         f"\rroom {rig.room() or '-':10s} x {p.x:6.2f} y {p.y:6.2f} "
                         f"yaw {np.degrees(p.yaw):6.1f}  v {v:+.2f} w {w:+.2f}  nearest {nearest:5.2f} m "
-                        f"{fields:10s} collisions {rig.sim.collisions} {state.fault[:40]}\n"
+                        f"{fields:10s} interlock {drive.status().state.value:8s} "
+                        f"collisions {rig.sim.collisions} {state.fault[:40]}\n"
                     )
                     out.flush()
                 time.sleep(CYCLE_S)  # teleop's own control period
         drive.stop()
+        drive.close()
     out.write("teleop ended\n")
     return 0
 
