@@ -208,7 +208,7 @@ class ControlLoop:
             estimate.room_name if estimate is not None else "",
             report.m_s if report is not None else math.nan,
             twist,
-            safety.state.value if hasattr(safety.state, "value") else str(safety.state),
+            safety.state.value,
             timings,
         )
 
