@@ -102,6 +102,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.commands.map",
     "app.commands.roomnet",
     "app.commands.sim",
+    "app.commands.service",
 )
 
 

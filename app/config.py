@@ -148,6 +148,33 @@ class NavigatorConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class ServiceConfig:
+    """The robot service (app.service, `roomnav run`; docs/service.md): map, control socket, retries."""
+
+    map_dir: str = "/var/lib/roomnav/map"  # the map the service navigates on (map.json, images/, roomnet/)
+    control_socket: str = "/run/roomnav/control.sock"  # UNIX stream socket of roomnav goal/cancel/status
+    socket_mode: str = "0660"  # octal file mode of the control socket (owner and group only)
+    control_period_s: float = 0.1  # one control cycle: perception, matching, policy, navigator
+    ready_timeout_s: float = 10.0  # frame, scan and feedback of both drives within this, else retry
+    stall_s: float = 1.0  # no control cycle finished for this long: the loop is stalled (no WATCHDOG=1)
+    retries: int = 3  # activation attempts after a failure before giving up (exit 1; systemd restarts)
+    retry_backoff_s: float = 1.0  # wait before the first retry; doubled on each further retry ...
+    retry_backoff_max_s: float = 10.0  # ... up to this
+    max_request_bytes: int = 4194304  # a control request line longer than this is refused
+    request_timeout_s: float = 5.0  # a client that sends no complete request within this is dropped
+
+
+@dataclass(frozen=True, slots=True)
+class SimConfig:
+    """The simulated robot behind the "sim" backends (camera, lidar and drive backend = "sim")."""
+
+    world: str = "warehouse-4"  # a shipped world name or a world file
+    variant: str = ""  # scene variant (moved, obstacles, covered, dim); empty: the unchanged scene
+    start: str = "dock"  # named start pose of the world
+    seed: int = 0  # wheel slip and encoder noise
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     log: LogConfig = field(default_factory=LogConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -157,6 +184,8 @@ class Config:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
 
 
 # Values outside these sets are rejected by name; backends are checked by the HAL registry too.
@@ -260,6 +289,13 @@ POSITIVE: frozenset[str] = frozenset(
         "navigator.fault_hold_s",
         "navigator.history",
         "navigator.goal_m_s_min",
+        "service.control_period_s",
+        "service.ready_timeout_s",
+        "service.stall_s",
+        "service.retry_backoff_s",
+        "service.retry_backoff_max_s",
+        "service.max_request_bytes",
+        "service.request_timeout_s",
     }
 )
 NODE_IDS: frozenset[str] = frozenset({"drive.left_node", "drive.right_node"})
@@ -388,6 +424,27 @@ def _check_cross_keys(cfg: Config) -> None:
     if f.warning_range_m < f.protective_range_m:
         raise ConfigError("lidar.fields.warning_range_m must not be smaller than protective_range_m")
     _check_navigation_keys(cfg)
+    _check_service_keys(cfg)
+
+
+def _check_service_keys(cfg: Config) -> None:
+    s = cfg.service
+    try:
+        mode = int(s.socket_mode, 8)
+    except ValueError:
+        raise ConfigError(f"service.socket_mode = {s.socket_mode!r} is not an octal file mode") from None
+    if not 0 <= mode <= 0o777 or mode & 0o007:
+        raise ConfigError(f"service.socket_mode = {s.socket_mode!r}: others may not use the socket (0..0770)")
+    if s.retries < 0:
+        raise ConfigError("service.retries must not be negative")
+    if not s.control_socket:
+        raise ConfigError("service.control_socket must be set (a path; the service opens no TCP port)")
+    sim = [k for k in ("camera", "lidar", "drive") if getattr(cfg, k).backend == "sim"]
+    if sim and len(sim) != 3:
+        raise ConfigError(
+            f"{', '.join(k + '.backend' for k in sim)} = 'sim' needs all three of camera, lidar and drive "
+            "on 'sim' (one simulated robot stands behind them)"
+        )
 
 
 def _check_navigation_keys(cfg: Config) -> None:
@@ -475,6 +532,8 @@ __all__ = [
     "PolicyConfig",
     "SafetyConfig",
     "ScannerFieldConfig",
+    "ServiceConfig",
+    "SimConfig",
     "config_from_dict",
     "iter_keys",
     "load_config",
