@@ -62,9 +62,10 @@ class Notifier:
             try:
                 if self._sock is None:
                     self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-                self._sock.sendto(payload, self._address)
+                # Never block the control loop on a full socket: a lost message is counted instead.
+                self._sock.sendto(payload, socket.MSG_DONTWAIT, self._address)
             except OSError as exc:
-                # systemd gone or socket full: the service keeps running; the watchdog will tell.
+                # systemd gone or its queue full: the service keeps running; the watchdog will tell.
                 self.errors += 1
                 if self.errors == 1:
                     log.warning("notify_failed", error=str(exc))

@@ -340,11 +340,6 @@ class Service:
                 lockstep=False,
                 yaw=WheelOdometry(hw.interlock, hw.kinematics),
             )
-            if not self.ready.is_set():
-                self.notifier.ready("running: idle, waiting for a goal")
-                self.ready.set()
-            self._set_phase("running", "idle")
-            log.info("service_ready", activation=self.activations, sim=hw.rig is not None)
             return self._supervise(hw, self.loop)
         except (HalError, ServiceError) as exc:
             log.error("service_error", error=str(exc))
@@ -361,6 +356,11 @@ class Service:
         thread = threading.Thread(target=self._control, args=(hw, loop), name="control-loop", daemon=True)
         thread.start()
         self.running.set()
+        if not self.ready.is_set():  # READY=1 once: the hardware is up and the loop ticks
+            self.ready.set()
+            self.notifier.ready("running: idle, waiting for a goal")
+        self._set_phase("running", "idle")
+        log.info("service_ready", activation=self.activations, sim=hw.rig is not None)
         stalled = False
         try:
             while not self._halt.wait(SUPERVISE_S):
@@ -395,7 +395,8 @@ class Service:
                 end = time.monotonic()
                 self._last_tick = end
                 if end - start > 2 * period:  # the drives' RPDO deadline is a few periods away
-                    log.warning("control_cycle_overrun", ms=round((end - start) * 1e3, 1), **report.timings_ms)
+                    ms = round((end - start) * 1e3, 1)
+                    log.warning("control_cycle_overrun", ms=ms, **report.timings_ms)
                 self._publish(hw, loop, report, end - start)
                 for cmd in taken:
                     cmd.result = self._outcome(cmd, loop)

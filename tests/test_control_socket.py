@@ -43,7 +43,8 @@ def test_valid_requests_parse() -> None:
         "goal", 3, image_id="img-0042"
     )
     png = base64.b64encode(b"\x89PNG....").decode()
-    assert parse_request(json.dumps({"v": 1, "op": "goal", "image_b64": png}).encode()).image == b"\x89PNG...."
+    line = json.dumps({"v": 1, "op": "goal", "image_b64": png}).encode()
+    assert parse_request(line).image == b"\x89PNG...."
 
 
 @pytest.mark.parametrize(
@@ -176,9 +177,8 @@ def test_a_stale_socket_is_replaced_a_live_one_or_a_file_is_not(tmp_path: Path) 
     stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     stale.bind(str(path))
     stale.close()  # left behind as by a killed service
-    with ControlServer(path, Recorder(), timeout_s=1.0):
-        with pytest.raises(ControlError, match="already listening"):
-            ControlServer(path, Recorder())
+    with ControlServer(path, Recorder(), timeout_s=1.0), pytest.raises(ControlError, match="listening"):
+        ControlServer(path, Recorder())
     plain = tmp_path / "not-a-socket"
     plain.write_text("keep me")
     with pytest.raises(ControlError, match="not a socket"):
@@ -193,8 +193,7 @@ def test_client_errors_are_one_line(tmp_path: Path) -> None:
 
 def test_a_slow_client_does_not_block_others(tmp_path: Path) -> None:
     path = tmp_path / "control.sock"
-    with ControlServer(path, Recorder(), timeout_s=5.0):
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as slow:
-            slow.connect(str(path))
-            slow.sendall(b'{"v":1,')  # and then nothing
-            assert call(path, {"op": "status"}, timeout_s=5.0)["ok"] is True
+    with ControlServer(path, Recorder(), timeout_s=5.0), socket.socket(socket.AF_UNIX) as slow:
+        slow.connect(str(path))
+        slow.sendall(b'{"v":1,')  # and then nothing
+        assert call(path, {"op": "status"}, timeout_s=5.0)["ok"] is True
