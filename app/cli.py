@@ -42,6 +42,23 @@ def _cmd_diag(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     _setup_logs(cfg, args)
+    if args.device == "record-bundle":
+        return _record_bundle(cfg, args)
+    if args.device == "all":
+        from app.diag.full import run_all
+
+        try:
+            checks = run_all(
+                cfg,
+                simulate=args.simulate,
+                duration_s=args.duration,
+                inject=args.inject,
+                playback=args.playback,
+            )
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        sys.stdout.write((render_json(checks) if args.json else render_table(checks)) + "\n")
+        return EXIT_FAIL if failed(checks) else 0
     devices = ["lidar", "drives", "camera"] if args.device == "hal" else [args.device]
     checks = []
     for device in devices:
@@ -58,6 +75,20 @@ def _cmd_diag(args: argparse.Namespace) -> int:
         )
     sys.stdout.write((render_json(checks) if args.json else render_table(checks)) + "\n")
     return EXIT_FAIL if failed(checks) else 0
+
+
+def _record_bundle(cfg: Config, args: argparse.Namespace) -> int:
+    from app.diag.bundle import record_bundle
+
+    if args.out is None:
+        raise CliError("record-bundle needs --out FILE.tar.gz")
+    out = Path(args.out)
+    log_file = Path(args.log) if args.log else None
+    manifest = record_bundle(cfg, out, config_path=args.config, simulate=args.simulate, log_file=log_file)
+    sys.stdout.write(f"wrote {out}: {len(manifest['files'])} files\n")
+    for name, why in manifest["missing"].items():
+        sys.stdout.write(f"  not included: {name}: {why}\n")
+    return 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -116,12 +147,14 @@ def build_parser() -> argparse.ArgumentParser:
         return sp
 
     d = with_config(sub.add_parser("diag", help="field diagnostics of the hardware"))
-    d.add_argument("device", choices=["lidar", "drives", "camera", "hal"])
+    d.add_argument("device", choices=["lidar", "drives", "camera", "hal", "all", "record-bundle"])
     d.add_argument("--simulate", action="store_true", help="run against the built-in device emulators")
     d.add_argument("--playback", default=None, help="camera: check a .bag/.db3 recording, not a live camera")
     d.add_argument("--duration", type=float, default=2.0, help="seconds to measure rates over")
     d.add_argument("--json", action="store_true", help="machine-readable output")
     d.add_argument("--inject", default=None, help="with --simulate: a fault to inject into the emulator")
+    d.add_argument("--out", default=None, help="record-bundle: the .tar.gz to write")
+    d.add_argument("--log", default=None, help="record-bundle: a log file to include (default: journalctl)")
     d.set_defaults(func=_cmd_diag, quiet_logs=True)
 
     b = with_config(sub.add_parser("bench", help="benchmarks (medians and p95 in this process)"))

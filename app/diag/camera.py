@@ -2,7 +2,7 @@
 
 Which camera: ``--playback FILE`` checks that recording through the playback backend (with depth
 whenever the recording has it); ``--simulate`` uses the simulator's camera when the build has one
-(``hal.sim.backends.open_sim_camera``), else ``camera.playback_file``; otherwise the camera the
+(``RigCamera``: a lock-step SimRig of its own), else ``camera.playback_file``; otherwise the camera the
 configuration names (the live D435i by default). Frames are read for ``duration_s`` or to the end
 of a recording. A camera that cannot be opened raises HalOpenError (the CLI prints one line).
 """
@@ -55,9 +55,18 @@ class _Measurement:
     error: str = ""  # the camera gave up
 
 
-def run(cfg: Config, *, simulate: bool, playback: str | None, duration_s: float) -> list[Check]:
+INJECTIONS = ("dropout",)  # --simulate only: the simulated camera stops sending frames
+
+
+def run(
+    cfg: Config, *, simulate: bool, playback: str | None, duration_s: float, inject: str | None = None
+) -> list[Check]:
     """Open the camera (see the module docstring), read for ``duration_s``, judge what came."""
+    if inject is not None and (not simulate or inject not in INJECTIONS):
+        raise ValueError(f"inject={inject!r}: needs simulate=True and one of {', '.join(INJECTIONS)}")
     camera = _open(cfg.camera, simulate=simulate, playback=playback)
+    if inject == "dropout":
+        camera.dropout = True  # type: ignore[attr-defined]  # the simulated camera's fault switch
     try:
         measured = _measure(camera, duration_s)
         return _checks(camera, cfg.camera, measured, duration_s)
@@ -79,7 +88,7 @@ def _open(cam: CameraConfig, *, simulate: bool, playback: str | None) -> Camera:
         if cam.playback_file:
             return _open_recording(cam, cam.playback_file)
         raise HalOpenError(
-            "camera --simulate: this build has no simulated camera (hal.sim.backends.open_sim_camera) "
+            "camera --simulate: this build has no simulator (hal.sim) "
             "and camera.playback_file is empty; pass --playback FILE (a .bag or .db3 recording)"
         )
     return open_camera(cam)
@@ -92,10 +101,53 @@ def _open_recording(cam: CameraConfig, path: str) -> Camera:
 
 def _sim_backend() -> Any | None:
     try:  # another part of the build; absent in a robot-only install
-        backends = importlib.import_module("hal.sim.backends")
+        importlib.import_module("hal.sim.rig")
     except ImportError:
         return None
-    return getattr(backends, "open_sim_camera", None)
+    return RigCamera
+
+
+SIM_WORLD = "warehouse-4"
+
+
+class RigCamera:
+    """The simulator's camera on a lock-step rig of its own (``--simulate``: no simulator is running).
+
+    Closing it closes the rig. With ``dropout`` set each read waits the camera time-out and raises
+    HalTimeout, as a camera that stopped sending does (the simulated one would raise at once).
+    """
+
+    def __init__(self, cfg: CameraConfig) -> None:
+        from hal.sim.rig import SimRig
+
+        self._rig = SimRig(SIM_WORLD)
+        try:
+            self._camera = self._rig.open_camera(cfg)
+        except BaseException:
+            self._rig.close()
+            raise
+        self._timeout_s = cfg.timeout_s
+        self.dropout = False
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._camera.intrinsics
+
+    @property
+    def stats(self) -> Any:
+        return self._camera.stats
+
+    def read(self, timeout: float | None = None) -> Frame:
+        self._camera.dropout = self.dropout
+        try:
+            return self._camera.read(timeout)
+        except HalTimeout:
+            time.sleep(timeout if timeout is not None else self._timeout_s)  # the time-out a camera takes
+            raise
+
+    def close(self) -> None:
+        self._camera.close()
+        self._rig.close()
 
 
 # ------------------------------------------------------------------------------------ measuring
