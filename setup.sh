@@ -20,6 +20,10 @@ need_pkgs=()
 ldconfig -p | grep -q 'libusb-1.0.so.0' || need_pkgs+=(libusb-1.0-0)
 ldconfig -p | grep -q 'libEGL.so.1' || need_pkgs+=(libegl1 libgl1 libegl-mesa0)
 ldconfig -p | grep -q 'libOSMesa.so' || need_pkgs+=(libosmesa6)
+# --dev: systemd-analyze verifies the unit file in the tests (Debian's systemd package; not started here).
+case ",$extras," in
+  *,dev,*) command -v systemd-analyze > /dev/null || need_pkgs+=(systemd) ;;
+esac
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   echo "setup.sh: installing system packages: ${need_pkgs[*]}"
   SUDO=""
