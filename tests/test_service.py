@@ -18,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from _service_sim import REPO, STALL_S, START_TIMEOUT_S, WATCHDOG_USEC, NotifyListener, sim_table, sim_toml
 
 from app.cli import main
 from app.config import config_from_dict
@@ -35,91 +36,7 @@ from app.log import setup_logging
 from app.notify import Notifier
 from app.service import Service
 
-REPO = Path(__file__).resolve().parent.parent
 MAP = demo_map_dir()
-WATCHDOG_USEC = 400_000  # pings every 0.2 s
-STALL_S = 1.0
-START_TIMEOUT_S = 90.0  # map, RoomNet, MuJoCo world and the first render, on a busy 2-core machine
-
-
-def sim_table(sock: Path) -> dict[str, Any]:
-    return {
-        "log": {"format": "json"},
-        "service": {
-            "map_dir": "demo:warehouse-4",
-            "control_socket": str(sock),
-            "stall_s": STALL_S,
-            "ready_timeout_s": 20.0,
-            "retry_backoff_s": 0.2,
-        },
-        "sim": {"world": "warehouse-4", "start": "dock"},
-        "camera": {"backend": "sim", "width": 320, "height": 240},
-        "lidar": {"backend": "sim"},
-        "drive": {"backend": "sim"},
-        "policy": {"m_s0": 0.02, "reach_min_peak": 0.15},  # the demo map's site tuning
-    }
-
-
-def sim_toml(sock: Path) -> str:
-    lines = []
-    for section, keys in sim_table(sock).items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in keys.items()]
-    return "\n".join(lines) + "\n"
-
-
-class NotifyListener:
-    """The systemd side of the notify protocol: a datagram socket in a temporary directory, read
-    on a thread of its own so that no message is lost while a test looks elsewhere."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(path))
-        self.sock.settimeout(0.1)  # how soon the reader notices close()
-        self.messages: list[dict[str, str]] = []
-        self._cond = threading.Condition()
-        self._closed = False
-        self._thread = threading.Thread(target=self._read, name="notify-listener")
-        self._thread.start()
-
-    def _read(self) -> None:
-        while not self._closed:
-            try:
-                data = self.sock.recv(4096)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            msg = dict(line.split("=", 1) for line in data.decode().splitlines() if "=" in line)
-            with self._cond:
-                self.messages.append(msg)
-                self._cond.notify_all()
-
-    def mark(self) -> int:
-        """Where the messages received from now on begin (for ``wait_for(since=...)``)."""
-        with self._cond:
-            return len(self.messages)
-
-    def wait_for(
-        self, pred: Callable[[dict[str, str]], bool], timeout_s: float, since: int | None = None
-    ) -> dict[str, str] | None:
-        """The first message from ``since`` (default: from now) matching ``pred``, within ``timeout_s``."""
-        start = self.mark() if since is None else since
-        found: list[dict[str, str]] = []
-
-        def seen() -> bool:
-            found[:] = [m for m in self.messages[start:] if pred(m)][:1]
-            return bool(found)
-
-        with self._cond:
-            self._cond.wait_for(seen, timeout_s)
-        return found[0] if found else None
-
-    def close(self) -> None:
-        self._closed = True
-        self._thread.join(timeout=5)
-        self.sock.close()
 
 
 def watchdog(m: dict[str, str]) -> bool:
@@ -280,12 +197,13 @@ def test_sigterm_stops_the_drives_and_exits_0_within_2_s(tmp_path: Path) -> None
     config = tmp_path / "sim.toml"
     config.write_text(sim_toml(tmp_path / "control.sock"))
     env = {**os.environ, "NOTIFY_SOCKET": str(listener.path), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    log = (tmp_path / "service.log").open("wb")  # a file, not a pipe nobody reads while it runs
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "run", "--config", str(config)],
         cwd=REPO,
         env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     try:
         ready = listener.wait_for(lambda m: m.get("READY") == "1", START_TIMEOUT_S, since=0)
@@ -298,8 +216,10 @@ def test_sigterm_stops_the_drives_and_exits_0_within_2_s(tmp_path: Path) -> None
     finally:
         if proc.poll() is None:
             proc.kill()
-        _, err = proc.communicate(timeout=10)
+            proc.wait(timeout=10)
+        log.close()
         listener.close()
+    err = (tmp_path / "service.log").read_bytes()
     assert rc == 0, err.decode()[-2000:]
     assert elapsed < 2.0, f"exit took {elapsed:.2f} s"
     assert any(m.get("STOPPING") == "1" for m in listener.messages)
