@@ -54,6 +54,8 @@ EXIT_OK, EXIT_FAILED, EXIT_CONFIG = 0, 1, 2
 REQUEST_WAIT_S = 2.0  # a request not taken by the loop within this is answered "timeout"
 STOP_JOIN_S = 1.0  # the loop gets this long to finish its cycle at shutdown (SIGTERM: exit < 2 s)
 HEALTHY_RUN_S = 30.0  # a run this long resets the count of failures in a row
+FAULT_RESTART_S = 5.0  # the navigator held in fault this long: re-activate (a latched drive fault
+# is cleared by the drives' NMT reset and configuration, a lost device by reopening it)
 SUPERVISE_S = 0.1
 
 
@@ -316,6 +318,8 @@ class Service:
     def _activate_and_run(self) -> str:
         """One activation and run; returns why it ended ("" when shut down)."""
         assert self.topomap is not None and self.perception is not None
+        with self._lock:
+            self._snapshot = {}  # nothing of the last run's robot state is shown as current
         self._set_phase("activating")
         try:
             self.hw = open_hardware(self.cfg)
@@ -329,6 +333,7 @@ class Service:
                 return ""
             self.activations += 1
             self.perception.reset()
+            previous = self.loop.navigator.status.goal if self.loop is not None else None
             self.loop = ControlLoop(
                 self.cfg,
                 self.topomap,
@@ -340,6 +345,9 @@ class Service:
                 lockstep=False,
                 yaw=WheelOdometry(hw.interlock, hw.kinematics),
             )
+            if previous is not None:  # the mission goes on after a recovery (from init_rotate)
+                self.loop.request_goal(previous)
+                log.info("goal_restored", room=previous.room, view=previous.view)
             return self._supervise(hw, self.loop)
         except (HalError, ServiceError) as exc:
             log.error("service_error", error=str(exc))
@@ -374,6 +382,9 @@ class Service:
                 elif stalled and age <= self.cfg.service.stall_s:
                     stalled = False
                     log.warning("control_loop_resumed")
+                held = self._fault_held()
+                if held:
+                    return held
         finally:
             self._halt.set()
             thread.join(timeout=STOP_JOIN_S)
@@ -381,6 +392,13 @@ class Service:
                 log.error("control_loop_did_not_stop", waited_s=STOP_JOIN_S)
                 hw.interlock.quick_stop()
         return self._loop_error
+
+    def _fault_held(self) -> str:
+        with self._lock:
+            state, since, reason = (self._snapshot.get(k) for k in ("state", "since", "reason"))
+        if state == "fault" and isinstance(since, float) and time.monotonic() - since > FAULT_RESTART_S:
+            return f"fault for {time.monotonic() - since:.0f} s: {reason}"
+        return ""
 
     # ---------------------------------------------------------------------- control loop
 

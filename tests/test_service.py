@@ -229,3 +229,33 @@ def test_sigterm_stops_the_drives_and_exits_0_within_2_s(tmp_path: Path) -> None
     assert stopped[-1]["left"] != "OPERATION_ENABLED" and stopped[-1]["right"] != "OPERATION_ENABLED"
     assert stopped[-1]["left_rad_s"] == 0.0 and stopped[-1]["right_rad_s"] == 0.0
     assert any(e.get("event") == "service_shutdown" and e.get("why") == "SIGTERM" for e in events)
+
+
+def test_a_latched_drive_fault_is_reported_then_cleared_by_reactivation(tmp_path: Path) -> None:
+    listener = NotifyListener(tmp_path / "notify.sock")
+    sock = tmp_path / "control.sock"
+    service = Service(
+        config_from_dict(sim_table(sock)), notifier=Notifier({"NOTIFY_SOCKET": str(listener.path)})
+    )
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(service.run()), name="test-service-fault")
+    thread.start()
+    try:
+        assert listener.wait_for(lambda m: m.get("READY") == "1", START_TIMEOUT_S, since=0) is not None
+        assert call(sock, {"op": "goal", "image_id": "img-0001"})["result"]["accepted"] is True
+        service.rig.drives.left.inject_overcurrent()  # latched in the drive until a fault reset
+        fault = listener.wait_for(lambda m: m.get("STATUS", "").startswith("fault"), 20.0)
+        assert fault is not None and "0x2310" in fault["STATUS"]
+        retry = listener.wait_for(lambda m: m.get("STATUS", "").startswith("retrying"), 20.0)
+        assert retry is not None and "fault for" in retry["STATUS"]
+        back = listener.wait_for(lambda m: m.get("STATUS", "").startswith("init_rotate"), START_TIMEOUT_S)
+        assert back is not None  # the restored goal, first cycle of the new run
+        st = call(sock, {"op": "status"})["result"]
+        assert st["activations"] == 2 and st["failures"] == 1 and "0x2310" in st["last_error"]
+        assert st["goal"] is not None and st["goal"]["view"] == "img-0001"  # the mission goes on
+        assert st["drives"]["left"]["fault_code"] == "0x0000"
+    finally:
+        service.shutdown("test")
+        thread.join(timeout=10)
+        listener.close()
+    assert result == [0]
