@@ -346,3 +346,21 @@ def test_frozen_vgg16_trains_the_heads_only(tmp_path: Path) -> None:
     ckpt = load_checkpoint(tmp_path / "run")
     for k, v in ckpt.backbone.state_dict().items():  # frozen, as in the paper: the file's weights
         assert torch.equal(v, saved[k]), k
+
+
+def test_ablations_on_other_recordings_reproduce_the_report(tmp_path: Path) -> None:
+    """`roomnav eval ablations` scores a run's heads as the report does: on the run's own held-out
+    recording it gives the report's numbers, for every model."""
+    from models.ablation import ablation_text, evaluate_run
+    from models.train import train
+
+    site, recs = make_site(tmp_path, drives=3, seconds=4.0)
+    run = train(site, recs[:2], tiny_config(backbone_epochs=1, head_epochs=1), val_recordings=[recs[2]])
+    result = evaluate_run(site, [recs[2]], threads=1)
+    assert set(result["models"]) == {*HEAD_MODES, "full+graph"}
+    for name, m in run.report["models"].items():
+        assert result["models"][name]["accuracy"] == pytest.approx(m["accuracy"]), name
+        assert result["models"][name]["confusion"] == m["confusion"], name
+    assert set(result["per_recording"]) == {recs[2].stem}
+    text = ablation_text(result)
+    assert "single-frame (backbone + linear)" in text and "base" in text

@@ -35,7 +35,7 @@ from app.perception import (
 )
 from app.recording import METADATA_RECORDING, RecordingError, RecordingReader
 
-EVAL_ACTION_MODULES: tuple[str, ...] = ()
+EVAL_ACTION_MODULES: tuple[str, ...] = ("models.ablation",)  # torch only when run
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
