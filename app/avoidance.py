@@ -37,7 +37,15 @@ import numpy.typing as npt
 from app.config import AvoidanceConfig, FootprintConfig
 from hal.types import FloatArray, Scan, Twist
 
-__all__ = ["AvoidanceResult", "avoid", "corridor_free", "rect_distance", "rollout_poses", "scan_points"]
+__all__ = [
+    "AvoidanceResult",
+    "avoid",
+    "corridor_free",
+    "field_guard",
+    "rect_distance",
+    "rollout_poses",
+    "scan_points",
+]
 
 NO_ECHO_M = 0.01  # ranges at or below this are no echo (S300: 0 = no measurement)
 MAX_ECHO_M = 81.0  # the S300's "no echo" code is 8191 cm
@@ -256,3 +264,44 @@ def _clearance(
     dy = np.maximum(np.abs(ly) - footprint.half_width_m, 0.0)
     dist: FloatArray = np.sqrt((dx * dx + dy * dy).min(axis=2))
     return dist
+
+
+def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: FootprintConfig) -> Twist:
+    """``twist``, or a slower one (half, then none), whose next ``guard_horizon_s`` brings no echo
+    into the scanner's protective field grown by ``field_margin_m``.
+
+    Turning in place sweeps the field sideways (avoidance only rates forward motion), and a pillar
+    the field is turned onto would hold the drives stopped. Echoes already inside the field are
+    the interlock's business and are not counted: backing away from them stays possible.
+    """
+    if twist.linear == 0.0 and twist.angular == 0.0:
+        return twist
+    x0 = footprint.scanner_x_m
+    x1 = x0 + cfg.field_front_m + cfg.field_margin_m
+    half = cfg.field_half_width_m + cfg.field_margin_m
+    reach = math.hypot(x1, half) + abs(twist.linear) * cfg.guard_horizon_s + 0.1
+    pts = scan_points(scan, footprint, reach, thin=_THIN_BEAMS)
+    if pts.shape[0] == 0:
+        return twist
+
+    def inside(px: FloatArray, py: FloatArray) -> npt.NDArray[np.bool_]:
+        return (px >= x0) & (px <= x1) & (np.abs(py) <= half)
+
+    fresh = ~inside(pts[:, 0], pts[:, 1])
+    pts = pts[fresh]
+    steps = max(1, round(cfg.guard_horizon_s / cfg.step_s))
+    times = np.linspace(cfg.step_s, cfg.guard_horizon_s, steps)
+    for scale in (1.0, 0.5):
+        v = np.array([twist.linear * scale])
+        w = np.array([twist.angular * scale])
+        xs, ys, yaws = rollout_poses(v, w, times)
+        ok = True
+        for x, y, yaw in zip(xs[0], ys[0], yaws[0], strict=True):
+            c, s = math.cos(yaw), math.sin(yaw)
+            dx, dy = pts[:, 0] - x, pts[:, 1] - y
+            if inside(c * dx + s * dy, -s * dx + c * dy).any():
+                ok = False
+                break
+        if ok:
+            return Twist(twist.linear * scale, twist.angular * scale)
+    return Twist(0.0, 0.0)

@@ -69,6 +69,13 @@ class AvoidanceConfig:
     speed_weight: float = 0.5  # cost of |v - v_visual| / max speed
     clearance_weight: float = 1.0  # cost of clearance short of clearance_good_m
     range_m: float = 4.0  # scan points farther than this are ignored
+    # The scanner's protective field (configured in the S300 itself): commands whose next
+    # guard_horizon_s would bring an echo into it, grown by field_margin_m, are cut short, because
+    # an intrusion stops the drives and a static obstacle inside it would hold them stopped.
+    field_front_m: float = 0.5  # protective field: this far ahead of the scanner ...
+    field_half_width_m: float = 0.4  # ... and this wide to each side
+    field_margin_m: float = 0.03  # doorways leave a protective field only ~0.2 m each side
+    guard_horizon_s: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,7 +90,7 @@ class PolicyConfig:
     reached_confirm: int = 2  # consecutive predictions the reached rule must hold for
     reach_min_peak: float = 0.0  # reached only once m_s has peaked at least this high (0: the paper's rule)
     lost_timeout_s: float = 5.0  # identified, then m_s <= m_s0 this long without reached -> lost
-    camera_hfov_deg: float = 69.0  # horizontal field of view of the query camera (D435i colour)
+    camera_hfov_deg: float = 55.0  # horizontal FOV of the query camera (D435i colour in its 4:3 modes)
     heading_gain: float = 1.2  # w = -heading_gain * bearing of the target view (1/s)
     max_turn_rad_s: float = 0.6  # turn rate limit of the visual steering
     max_speed_m_s: float = 0.4  # forward speed at m_s >= m_s_full, target straight ahead

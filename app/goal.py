@@ -40,6 +40,7 @@ __all__ = [
 ]
 
 DEFAULT_M_S_MIN = 0.1  # navigator.goal_m_s_min's default
+ROOMNET_SURE = 0.9  # RoomNet's probability above which its room must be the one matching confirms
 COMPARABLE = 0.8  # rooms whose best m_s is at least this fraction of the best room's are a tie for RoomNet
 
 
@@ -139,6 +140,18 @@ def resolve_goal(
         log.warning("goal_rejected", best_room=top.room, best_view=top.view, m_s=top.m_s, m_s_min=m_s_min)
         raise GoalError(msg)
     best = max(confirmed, key=lambda s: s.m_s)  # the first on ties
+    sure = scores[0]
+    if sure.roomnet_p is not None and sure.roomnet_p >= ROOMNET_SURE and best.room != sure.room:
+        # RoomNet is sure of one room, matching finds the picture only in another: a look-alike
+        # (a poster, a shelf) elsewhere. Sending the robot to either room would be a guess.
+        msg = (
+            f"the goal image is ambiguous: RoomNet puts it in {sure.room} (p {sure.roomnet_p:.2f}) "
+            f"but matching confirms it only in {best.room} (m_s {best.m_s:.3f}; "
+            f"{sure.room}: {sure.m_s:.3f}); "
+            "take the picture where more of the place is in view, or give a map image id"
+        )
+        log.warning("goal_ambiguous", roomnet_room=sure.room, matched_room=best.room, m_s=best.m_s)
+        raise GoalError(msg)
     if perception is not None:
         # Matching discriminates; where rooms match comparably well (look-alike aisles), RoomNet's
         # ranking picks among them.

@@ -21,7 +21,7 @@ OpenCV's RANSAC seeds its own generator per call, so results are deterministic.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -62,6 +62,10 @@ class ImageFeatures:
         return int(self.points.shape[0])
 
 
+NO_MATCH_POINTS: FloatArray = np.zeros((0, 2), dtype=np.float64)
+NO_MATCH_POINTS.flags.writeable = False
+
+
 @dataclass(frozen=True, slots=True)
 class MatchResult:
     """One query matched against one reference image.
@@ -82,6 +86,9 @@ class MatchResult:
     target_x: float
     scale_ratio: float
     homography: FloatArray | None  # query -> reference pixels, None when not verified
+    # the verified pairs themselves (pixels at the working size): goal homing solves a pose from them
+    query_points: FloatArray = field(default_factory=lambda: NO_MATCH_POINTS)
+    ref_points: FloatArray = field(default_factory=lambda: NO_MATCH_POINTS)
 
     @property
     def matched(self) -> bool:
@@ -178,6 +185,8 @@ class FeatureMatcher:
             target_x=target,
             scale_ratio=scale,
             homography=np.asarray(homography, dtype=np.float64),
+            query_points=q,
+            ref_points=r,
         )
 
     def match_set(self, query: ImageFeatures, transit_set: list[ImageFeatures]) -> SetMatch:
@@ -189,6 +198,14 @@ class FeatureMatcher:
         best = int(np.argmax(scores))
         progress = best / (len(transit_set) - 1) if len(transit_set) > 1 else 1.0
         return SetMatch(best, scores[best], progress, scores, results[best])
+
+    def ratio_pairs(self, query: ImageFeatures, ref: ImageFeatures) -> tuple[FloatArray, FloatArray]:
+        """Query and reference pixels of the ratio-test matches, before any geometric model
+        (goal homing verifies them with its own 3-D model, which a homography would cut short)."""
+        self._check(query)
+        self._check(ref)
+        pairs = self._ratio_matches(query, ref)
+        return query.points[pairs[:, 0]], ref.points[pairs[:, 1]]
 
     def _check(self, features: ImageFeatures) -> None:
         if features.detector != self.cfg.detector or (features.width, features.height) != self.size:

@@ -16,23 +16,34 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from app.avoidance import avoid
+import numpy as np
+import numpy.typing as npt
+
+from app.avoidance import avoid, field_guard
 from app.config import Config
 from app.goal import Goal
+from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
 from app.navigator import Mode, NavCommand, Navigator, Observation, Target, TargetReport
+from app.odometry import OdomPose, WheelOdometry, wrap
+from app.openings import OpeningMemory, find_openings
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, visual_twist
 from app.safety import SafetyInterlock, SafetyState
+from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
 from hal.diffdrive import DiffDrive
-from hal.types import Camera, HalTimeout, Lidar, Scan, Twist
+from hal.types import Camera, Frame, HalTimeout, Lidar, Twist
+
+if TYPE_CHECKING:
+    from hal.sim.geometry import Pose2D
+    from hal.sim.rig import SimRig
 
 log = get_logger(__name__)
 # Stuck detection while seeking (cycles at the 10 Hz control rate).
@@ -41,6 +52,11 @@ STUCK_TURN = 0.05  # rad/s
 STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
+ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
+GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close, then turn to its yaw
+GOAL_POS_TOL_M = 0.2  # goal reached: a fresh estimate from the goal view puts it this close ...
+GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
+GOAL_FRESH_S = 1.0  # ... made within this long
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +71,7 @@ class CycleReport:
     twist: Twist
     safety: str
     timings_ms: dict[str, float]
+    activity: str = ""  # what the local policy is doing: tracking, exit search, homing, search turn
 
 
 class ControlLoop:
@@ -71,7 +88,7 @@ class ControlLoop:
         kinematics: DiffDrive,
         *,
         lockstep: bool,
-        yaw: Callable[[], float],
+        yaw: Callable[[], float] | None = None,
     ) -> None:
         self.cfg = cfg
         self.topomap = topomap
@@ -81,7 +98,20 @@ class ControlLoop:
         self.drive = drive
         self.kin = kinematics
         self.lockstep = lockstep
+        self.odometry = WheelOdometry(kinematics)
+        # init_rotate counts the turn on this heading (unwrapped): wheel odometry unless the caller
+        # has a better source (an IMU)
         self._yaw = yaw
+        self.openings = OpeningMemory()
+        self.exit_search = ExitSearch()
+        self.homing = GoalHoming(HomingConfig())
+        self._scanner_x = cfg.safety.footprint.scanner_x_m
+        self._last_scan = -1
+        self._exit: ExitCommand | None = None
+        self._passing: DoorPass | None = None  # the doorway the identified transit lies in
+        self._passed = False
+        self._frame: Frame | None = None
+        self._target_kind = ""
         self.matcher = FeatureMatcher(cfg.matching)
         self.navigator = Navigator(topomap, cfg.navigator)
         self.tracker = ScoreTracker(cfg.policy)
@@ -96,6 +126,10 @@ class ControlLoop:
         self._last_bearing: float | None = None
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
+        self._entry: tuple[float, float] | None = None
+        self._goal_streak = 0
+        self._now = 0.0
+        self._open_heading = 0.0  # avoidance's last open heading (rad, left positive)
 
     # ------------------------------------------------------------------------- requests
 
@@ -117,11 +151,48 @@ class ControlLoop:
         return feats
 
     def _reset_policy(self, target: Target, now: float) -> None:
+        came_through = self._target_kind == "transit" and self.tracker.reached_at is not None
         self._target_id = target.id
+        self._target_kind = target.kind
         self.tracker.reset()
         self.search.reset(now)
         self.goal_rule.reset()
+        self.exit_search.reset()
+        self.homing.reset()
         self._last_bearing = None
+        # A new room (a transit reached) or a new start: the openings seen so far belong elsewhere.
+        self.openings.clear()
+        self._passing = None
+        self._passed = False
+        self._entry = (self.odometry.pose.x, self.odometry.pose.y) if came_through else None
+
+    def _observe_openings(self, pose: OdomPose) -> None:
+        scan = self.lidar.latest()
+        if scan is None or scan.scan_number == self._last_scan:
+            return
+        self._last_scan = scan.scan_number
+        self.openings.add(find_openings(scan, pose, self._scanner_x, self.openings.cfg))
+        if self._entry is not None:
+            self.openings.reject_near(*self._entry, ENTRY_REJECT_M)
+
+    def _home(self, now: float, query: ImageFeatures) -> None:
+        """A goal-pose estimate from this frame's depth, when the goal view is matched well enough."""
+        frame = self._frame
+        if frame is None or frame.depth is None or self._goal_features is None:
+            return
+        q, r = self.matcher.ratio_pairs(query, self._goal_features)
+        rel = relative_goal_pose(q, r, frame.depth, frame.intrinsics, frame.intrinsics, self.matcher.size,
+                                 self.homing.cfg)
+        if rel is not None:
+            self.homing.add(now, self.odometry.pose, rel)
+
+    def _at_goal(self, now: float) -> bool:
+        """Homing's stop rule: the fused estimate is reached and a fresh one from the goal view agrees."""
+        fresh = self.homing.latest(now, GOAL_FRESH_S)
+        if fresh is None:
+            return False
+        pose = self.odometry.pose
+        return fresh.range_m <= GOAL_POS_TOL_M and abs(wrap(fresh.yaw - pose.yaw)) <= GOAL_YAW_TOL_RAD
 
     def _judge_target(
         self, target: Target, query: ImageFeatures, estimate: RoomEstimate | None, now: float
@@ -140,10 +211,38 @@ class ControlLoop:
         b = bearing(match, self.cfg.policy)
         if math.isfinite(b):
             self._last_bearing = b
-        search = self.search.update(now, decision.identified, self._last_bearing)
-        reached = decision.state.name == "REACHED"
+        pose = self.odometry.pose
+        self._exit = None
+        homing = False
         if target.kind == "goal":
-            reached = self.goal_rule.update(now, match).at_goal
+            self._home(now, query)
+            homing = self.homing.fused(now) is not None
+        elif decision.identified or self._passing is not None:
+            self.exit_search.reset()
+            if self._passing is None and math.isfinite(b):
+                o = opening_for_bearing(pose, self.openings, -b, self.exit_search.cfg)
+                if o is not None:
+                    self._passing = DoorPass(o, self.openings.cfg.approach_m, self.exit_search.cfg)
+        else:
+            self._exit = self.exit_search.update(now, pose, self.openings)
+        if self._exit is not None or homing:
+            self.search.reset(now)  # moving with a purpose: not yet a reason to scan in place
+        search = self.search.update(now, decision.identified or homing, self._last_bearing)
+        # The paper's reached rule; but through a doorway committed to, the robot is past the transit
+        # when it is through the doorway (a score dipping at the door frame is not "passed it").
+        paper_reached = decision.state.name == "REACHED"
+        if self._passing is not None:
+            # ... or the paper's rule once RoomNet has the robot in the room the edge leads to
+            dst = target.edge.dst if target.edge is not None else None
+            in_next = estimate is not None and estimate.room_name == dst
+            reached = self._passed or (paper_reached and in_next)
+        else:
+            reached = paper_reached
+        if target.kind == "goal":
+            if self._frame is not None and self._frame.depth is not None:
+                reached = self._streak(self._at_goal(now))
+            else:  # a camera without depth: the image-only rule (score, scale ratio, bearing)
+                reached = self.goal_rule.update(now, match).at_goal
         report = TargetReport(
             target.id,
             match.m_s,
@@ -154,8 +253,13 @@ class ControlLoop:
         )
         return report, match, (decision, search)
 
+    def _streak(self, ok: bool) -> bool:
+        self._goal_streak = self._goal_streak + 1 if ok else 0
+        return self._goal_streak >= self.cfg.policy.goal_confirm
+
     def tick(self, now: float) -> CycleReport:
         t0 = time.perf_counter()
+        self._now = now
         timings: dict[str, float] = {}
         stale: list[str] = []
         estimate: RoomEstimate | None = None
@@ -165,6 +269,7 @@ class ControlLoop:
         except HalTimeout:
             frame = None
             stale.append("camera")
+        self._frame = frame
         if frame is not None:
             estimate = self.perception.step(frame)
             t1 = time.perf_counter()
@@ -173,6 +278,8 @@ class ControlLoop:
             timings["features"] = (time.perf_counter() - t1) * 1e3
         safety = self.drive.poll(now) if self.lockstep else self.drive.status(now)
         wheels = self.drive.update(now)
+        pose = self.odometry.update(wheels)
+        self._observe_openings(pose)
         target = self._command.target if self._command is not None else None
         report: TargetReport | None = None
         match: MatchResult | None = None
@@ -184,7 +291,7 @@ class ControlLoop:
         obs = Observation(
             estimate=estimate,
             target=report,
-            yaw=self._yaw(),
+            yaw=self._yaw() if self._yaw is not None else pose.yaw,
             drive_fault=wheels.fault or None,
             stale=tuple(stale),
             safety_fault=safety.reason if safety.reason.startswith("scanner") else None,
@@ -210,29 +317,70 @@ class ControlLoop:
             twist,
             safety.state.value,
             timings,
+            self._activity(),
         )
 
+    def _activity(self) -> str:
+        pose = self.odometry.pose
+        if self._target_kind == "goal":
+            goal = self.homing.fused(self._now)
+            if goal is not None:
+                return f"homing: goal estimate {math.hypot(goal.x - pose.x, goal.y - pose.y):.2f} m away"
+        if self._passing is not None:
+            o = self._passing.opening
+            return f"passing opening {o.id} at ({o.x:.1f}, {o.y:.1f})"
+        if self._exit is not None:
+            o = self._exit.opening
+            return f"exit search: {self._exit.phase.value} opening {o.id} at ({o.x:.1f}, {o.y:.1f})"
+        return "tracking" if self.tracker.state.name == "IDENTIFIED" else self.tracker.state.name.lower()
+
     def _twist_for(self, cmd: NavCommand, match: MatchResult | None, extras: Any) -> Twist:
+        if cmd.mode is Mode.STOP:
+            self._stuck = 0
+            return cmd.twist if cmd.twist is not None else Twist()
+        desired = self._policy_twist(cmd, match, extras)
+        scan = self.lidar.latest()
+        if scan is None:
+            return desired
+        twist = desired
+        if desired.linear > 0:
+            result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+            twist, self._open_heading = result.twist, result.heading_rad
+        twist = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+        return self._unstick(desired, twist)
+
+    def _policy_twist(self, cmd: NavCommand, match: MatchResult | None, extras: Any) -> Twist:
         if cmd.twist is not None:
-            return cmd.twist
+            return cmd.twist  # init_rotate / classify turn in place
         if match is None or extras is None:
             return Twist()
         decision, search = extras
         if cmd.mode is Mode.SEARCH or search.action is SearchAction.TURN:
             return search.twist
-        desired = visual_twist(match, decision, self.cfg.policy)
-        scan = self.lidar.latest()
-        if scan is None or desired.linear <= 0:
-            return desired
-        return self._avoid(scan, desired)
+        return self._desired(match, decision)
 
-    def _avoid(self, scan: Scan, desired: Twist) -> Twist:
-        result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
-        twist = result.twist
-        # Stuck: the policy wants to go, avoidance keeps the robot standing (an obstacle between it
-        # and the target view). Back off slowly, then turn toward avoidance's open heading, so the
-        # next cycles see a way round instead of standing still until the leg time-out.
-        if desired.linear > 0 and abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN:
+    def _desired(self, match: MatchResult, decision: Any) -> Twist:
+        """The twist the policy wants before avoidance: homing, exit search or the visual twist."""
+        pose = self.odometry.pose
+        goal = self.homing.fused(self._now) if self._target_kind == "goal" else None
+        if goal is not None:
+            if math.hypot(goal.x - pose.x, goal.y - pose.y) > GOAL_ARRIVE_M:
+                return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
+            return turn_to(pose, goal.yaw, self.exit_search.cfg)
+        if self._exit is not None:
+            return self._exit.twist
+        if self._passing is not None:
+            twist, self._passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
+            return twist
+        return visual_twist(match, decision, self.cfg.policy)
+
+    def _unstick(self, desired: Twist, twist: Twist) -> Twist:
+        """Stuck: the policy wants to move, avoidance or the field guard keep the robot standing (an
+        obstacle between it and the target view, a pillar beside it while it must turn). Back off
+        slowly, then turn toward avoidance's open heading, so the next cycles see a way round
+        instead of standing until the leg time-out."""
+        wants = abs(desired.linear) >= STUCK_SPEED or abs(desired.angular) >= STUCK_TURN
+        if wants and abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN:
             self._stuck += 1
         else:
             self._stuck = 0
@@ -240,8 +388,13 @@ class ControlLoop:
             phase = (self._stuck - STUCK_CYCLES) % (BACK_OFF_CYCLES + TURN_CYCLES)
             if phase < BACK_OFF_CYCLES:
                 return Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
-            side = 1.0 if result.heading_rad >= 0 else -1.0
-            return Twist(0.0, side * self.cfg.navigator.rotate_rad_s)
+            side = 1.0 if self._open_heading >= 0 else -1.0
+            scan = self.lidar.latest()
+            turn = Twist(0.0, side * self.cfg.navigator.rotate_rad_s)
+            if scan is not None and field_guard(scan, turn, self.cfg.policy.avoidance,
+                                                self.cfg.safety.footprint) != turn:
+                turn = Twist(0.0, -turn.angular)  # the other way round is free
+            return turn
         return twist
 
 
@@ -273,16 +426,21 @@ def run_sim_mission(
     *,
     world: str,
     variant: str | None,
-    start: str | None,
-    goal_image_id: str,
+    start: str | Pose2D | None,
+    goal_image: npt.NDArray[np.uint8] | None = None,
+    goal_image_id: str | None = None,
     goal_pose: tuple[float, float] | None = None,
     max_time_s: float = 300.0,
     control_period_s: float = 0.1,
     on_cycle: Callable[[CycleReport], None] | None = None,
     seed: int = 0,
+    events: Sequence[tuple[float, Callable[[SimRig], None]]] = (),
 ) -> MissionResult:
-    """Run one mission in lock-step: the robot starts at ``start`` and must find ``goal_image_id``."""
-    from app.goal import goal_from_map_image
+    """Run one mission in lock-step: the robot starts at ``start`` and must reach the place in
+    ``goal_image`` (a picture, resolved to a room by RoomNet and matching) or, for tests, the map
+    image ``goal_image_id``. ``events`` are (time, action) pairs applied to the rig on the way
+    (kidnapping the robot, injecting faults)."""
+    from app.goal import goal_from_map_image, resolve_goal
     from app.topomap import load_map
     from hal.config import CameraConfig
     from hal.sim.rig import SimRig, wait_until
@@ -291,33 +449,34 @@ def run_sim_mission(
     # One onnxruntime thread: two threads may sum in another order from run to run, and a lock-step
     # mission must be repeatable.
     perception = Perception.load(map_dir, threads=1)
-    goal = goal_from_map_image(topomap, goal_image_id)
+    if goal_image is not None:
+        goal = resolve_goal(
+            goal_image, topomap, perception, FeatureMatcher(cfg.matching), m_s_min=cfg.navigator.goal_m_s_min
+        )
+        perception.reset()
+    elif goal_image_id is not None:
+        goal = goal_from_map_image(topomap, goal_image_id)
+    else:
+        raise ValueError("give goal_image or goal_image_id")
+    pending = sorted(events, key=lambda e: e[0])
     with SimRig(world, variant=variant, start=start, seed=seed) as rig:
         kin = DiffDrive.from_config(rig.drive_cfg)
         raw_drive = rig.open_drive()
         lidar = rig.open_lidar()
-        camera = rig.open_camera(CameraConfig(backend="sim", width=320, height=240))
+        camera = rig.open_camera(CameraConfig(backend="sim", width=320, height=240, depth=True))
         interlock = SafetyInterlock(raw_drive, lidar, cfg.safety, kinematics=kin, clock=rig.now)
         interlock.enable()
         wait_until(rig, lambda: interlock.update(rig.now()).enabled, 2.0)
-        yaw0 = {"yaw": 0.0, "last": rig.pose.yaw}
-
-        def odometry_yaw() -> float:  # unwrapped heading: init_rotate counts full turns
-            cur = rig.pose.yaw
-            d = (cur - yaw0["last"] + math.pi) % (2 * math.pi) - math.pi
-            yaw0["yaw"] += d
-            yaw0["last"] = cur
-            return yaw0["yaw"]
-
-        loop = ControlLoop(
-            cfg, topomap, perception, camera, lidar, interlock, kin, lockstep=True, yaw=odometry_yaw
-        )
+        loop = ControlLoop(cfg, topomap, perception, camera, lidar, interlock, kin, lockstep=True)
         loop.request_goal(goal)
         steps = max(1, round(control_period_s / rig.sim.dt))
         result = MissionResult(False, False, "", "", 0.0, math.inf, 0.0, 0, 0, 0)
         t_start = rig.now()
         last = (rig.pose.x, rig.pose.y)
         while rig.now() - t_start < max_time_s:
+            while pending and rig.now() - t_start >= pending[0][0]:
+                pending.pop(0)[1](rig)
+                last = (rig.pose.x, rig.pose.y)  # a kidnapping is no path driven
             report = loop.tick(rig.now())
             result.tick_ms.append(report.timings_ms.get("total", 0.0))
             p = rig.pose

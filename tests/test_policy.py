@@ -235,7 +235,8 @@ def test_steer_turns_toward_the_target_view() -> None:
     assert steer(match(target_x=0.3), CFG) < 0  # target right of the axis: clockwise
     assert steer(match(target_x=-0.3), CFG) > 0
     assert steer(match(target_x=0.0), CFG) == 0.0
-    assert steer(match(target_x=1.0), CFG) == -CFG.max_turn_rad_s
+    # at the image edge a high gain saturates at the turn limit
+    assert steer(match(target_x=1.0), replace(CFG, heading_gain=3.0)) == -CFG.max_turn_rad_s
     assert steer(match(target_x=math.nan), CFG) == 0.0
     # at the image edge the bearing is half the field of view
     assert bearing(match(target_x=1.0), CFG) == pytest.approx(math.radians(CFG.camera_hfov_deg / 2))

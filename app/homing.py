@@ -1,0 +1,143 @@
+"""Goal homing: where the goal picture was taken, from the current colour + depth frame.
+
+The goal is a picture. Matching says whether it is in view (m_s) and roughly where (bearing,
+scale ratio), which is enough to head for it but not to stop *at* it: a robot that only keeps
+the goal view centred arrives at the right distance on the wrong side. With the D435i's depth,
+the current frame's matched keypoints are 3-D points; the goal picture holds the same points in
+2-D; a PnP solve (RANSAC) gives the goal camera's pose relative to the current camera, in metres.
+Estimates are kept in the odometry frame for a few seconds and fused by a median, so the robot
+can drive the last metre while the view turns away, and the final stop is checked on a fresh
+estimate from the goal view itself.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.odometry import OdomPose, wrap
+from hal.types import Intrinsics
+
+__all__ = ["GoalEstimate", "GoalHoming", "HomingConfig", "relative_goal_pose"]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class HomingConfig:
+    min_inliers: int = 15  # fewer PnP inliers give metre-scale errors (measured in the simulator)
+    min_inlier_ratio: float = 0.3  # inliers / matched pairs with depth
+    reprojection_px: float = 3.0  # PnP RANSAC threshold at the matcher's working size
+    min_depth_m: float = 0.2
+    max_depth_m: float = 8.0
+    camera_x_m: float = 0.25  # the camera sits this far ahead of the axle, on the centre line
+    keep_s: float = 6.0  # estimates older than this are dropped (odometry drifts)
+    keep: int = 7  # at most this many recent estimates are fused
+
+
+@dataclass(frozen=True, slots=True)
+class GoalEstimate:
+    """The goal pose (the goal picture's axle pose) in the odometry frame."""
+
+    t: float
+    x: float
+    y: float
+    yaw: float
+    inliers: int
+    range_m: float  # how far the goal was from the robot when estimated
+
+
+def _k(intr: Intrinsics, size: tuple[int, int]) -> FloatArray:
+    sx, sy = size[0] / intr.width, size[1] / intr.height
+    return np.array([[intr.fx * sx, 0, intr.ppx * sx], [0, intr.fy * sy, intr.ppy * sy], [0, 0, 1.0]])
+
+
+def relative_goal_pose(
+    query_px: FloatArray,
+    goal_px: FloatArray,
+    depth: npt.NDArray[np.float32],
+    query_intr: Intrinsics,
+    goal_intr: Intrinsics,
+    size: tuple[int, int],
+    cfg: HomingConfig,
+) -> tuple[float, float, float, int] | None:
+    """(dx, dy, dyaw, inliers) of the goal axle pose in the robot frame (x ahead, y left), or None.
+
+    ``query_px`` / ``goal_px`` are matched pixels at the matcher's working ``size``; ``depth`` is
+    the query frame's aligned depth (metres, 0 = none) at its own resolution.
+    """
+    if query_px.shape[0] < cfg.min_inliers:
+        return None
+    h, w = depth.shape
+    u = np.clip((query_px[:, 0] * w / size[0]).astype(np.intp), 0, w - 1)
+    v = np.clip((query_px[:, 1] * h / size[1]).astype(np.intp), 0, h - 1)
+    z = depth[v, u].astype(np.float64)
+    ok = (z >= cfg.min_depth_m) & (z <= cfg.max_depth_m)
+    if int(ok.sum()) < cfg.min_inliers:
+        return None
+    kq = _k(query_intr, size)
+    zs = z[ok]
+    xs = (query_px[ok, 0] - kq[0, 2]) / kq[0, 0] * zs
+    ys = (query_px[ok, 1] - kq[1, 2]) / kq[1, 1] * zs
+    x3 = np.stack([xs, ys, zs], axis=1)
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(
+        x3,
+        goal_px[ok].astype(np.float64),
+        _k(goal_intr, size),
+        None,
+        iterationsCount=200,
+        reprojectionError=cfg.reprojection_px,
+        confidence=0.99,
+        flags=cv2.SOLVEPNP_EPNP,
+    )
+    n = 0 if inliers is None else len(inliers)
+    if not found or n < cfg.min_inliers or n < cfg.min_inlier_ratio * int(ok.sum()):
+        return None
+    rot, _ = cv2.Rodrigues(rvec)
+    centre = -rot.T @ np.asarray(tvec, dtype=np.float64).ravel()  # goal camera in the query camera frame
+    axis = rot.T @ np.array([0.0, 0.0, 1.0])  # goal optical axis in the query camera frame
+    # camera frame: x right, y down, z ahead -> robot frame: x ahead, y left
+    dyaw = math.atan2(-axis[0], axis[2])
+    cam_x, cam_y = cfg.camera_x_m + centre[2], -centre[0]
+    return cam_x - cfg.camera_x_m * math.cos(dyaw), cam_y - cfg.camera_x_m * math.sin(dyaw), dyaw, n
+
+
+class GoalHoming:
+    """Recent goal-pose estimates in the odometry frame, fused by a median."""
+
+    def __init__(self, cfg: HomingConfig | None = None) -> None:
+        self.cfg = cfg or HomingConfig()
+        self._est: deque[GoalEstimate] = deque(maxlen=self.cfg.keep)
+
+    def reset(self) -> None:
+        self._est.clear()
+
+    def add(self, now: float, pose: OdomPose, rel: tuple[float, float, float, int]) -> GoalEstimate:
+        dx, dy, dyaw, n = rel
+        x, y = pose.to_odom(dx, dy)
+        est = GoalEstimate(now, x, y, pose.yaw + dyaw, n, math.hypot(dx, dy))
+        self._est.append(est)
+        return est
+
+    def latest(self, now: float, max_age_s: float) -> GoalEstimate | None:
+        if self._est and now - self._est[-1].t <= max_age_s:
+            return self._est[-1]
+        return None
+
+    def fused(self, now: float) -> GoalEstimate | None:
+        while self._est and now - self._est[0].t > self.cfg.keep_s:
+            self._est.popleft()
+        if not self._est:
+            return None
+        xs = np.array([e.x for e in self._est])
+        ys = np.array([e.y for e in self._est])
+        ref = self._est[-1].yaw
+        yaws = np.array([ref + wrap(e.yaw - ref) for e in self._est])
+        last = self._est[-1]
+        return GoalEstimate(last.t, float(np.median(xs)), float(np.median(ys)), float(np.median(yaws)),
+                            last.inliers, last.range_m)

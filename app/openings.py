@@ -1,0 +1,208 @@
+"""Doorway candidates from the laser scan: where the exits of the current room may be.
+
+A transit set is the robot's view while approaching a doorway from within ~2 m of it; from
+across a room, or from the side, it matches too weakly to be identified. The exits of a room,
+though, are easy for the scanner: a gap in the wall with the room behind it seen through. The
+seek behaviour drives to each candidate's approach point, faces it, and lets matching decide
+whether it is the planned transit (vision decides, the laser only proposes). Candidates live in
+the odometry frame and are forgotten when the robot leaves the room: no map is kept.
+
+An opening is a run of beams that see at least ``see_through_m`` beyond both of its jambs (the
+nearest points on either side), with the jambs ``min_width_m`` .. ``max_width_m`` apart.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import numpy.typing as npt
+
+from app.odometry import OdomPose
+from hal.types import Scan
+
+__all__ = ["Opening", "OpeningConfig", "OpeningMemory", "find_openings"]
+
+
+@dataclass(frozen=True, slots=True)
+class OpeningConfig:
+    min_width_m: float = 0.7  # narrower gaps are not doorways the robot fits through
+    max_width_m: float = 2.6  # wider ones are open floor between obstacles, not doors
+    see_through_m: float = 0.8  # the beams in the gap reach at least this far past both jambs
+    max_range_m: float = 12.0  # jambs farther than this are too uncertain to drive to
+    merge_m: float = 0.6  # candidates whose centres are this close are the same opening
+    approach_m: float = 1.5  # the approach point: this far in front of the opening, room side
+    min_sightings: int = 2  # seen in this many scans before it is a candidate
+
+
+@dataclass(frozen=True, slots=True)
+class Opening:
+    """A doorway candidate in the odometry frame; ``normal`` points out of the room, through it."""
+
+    x: float
+    y: float
+    nx: float
+    ny: float
+    width: float
+    sightings: int = 1
+    rejected: bool = False
+    id: int = 0
+
+    def approach_point(self, distance: float) -> tuple[float, float]:
+        return self.x - distance * self.nx, self.y - distance * self.ny
+
+    @property
+    def facing_yaw(self) -> float:
+        """The heading that looks straight through the opening."""
+        return math.atan2(self.ny, self.nx)
+
+
+def find_openings(
+    scan: Scan, pose: OdomPose, scanner_x_m: float, cfg: OpeningConfig | None = None
+) -> list[Opening]:
+    """Openings in one scan, in the odometry frame (``pose`` is the axle's at the scan)."""
+    cfg = cfg or OpeningConfig()
+    r = np.asarray(scan.ranges, dtype=np.float64)
+    a = np.asarray(scan.angles, dtype=np.float64)
+    far = ~np.isfinite(r) | (r <= 0.05)  # no return: nothing within the scanner's range
+    r = np.where(far, 30.0, r)
+    xs = scanner_x_m + r * np.cos(a)
+    ys = r * np.sin(a)
+    out: list[tuple[float, float, Opening]] = []  # jamb bearings, opening (scanner frame)
+    n = r.shape[0]
+    i = 0
+    while i < n - 2:
+        # a rising edge: beam i is a jamb, beam i+1 sees far beyond it
+        if r[i] <= cfg.max_range_m and r[i + 1] - r[i] >= cfg.see_through_m:
+            found = _far_jamb(r, xs, ys, i, cfg)
+            if found is not None:
+                j, opening = found
+                out.append((a[i], a[j], opening))
+                i = j
+                continue
+        i += 1
+    return [_to_odom(o, pose) for _, _, o in _not_behind(out, scanner_x_m)]
+
+
+Sighting = tuple[float, float, Opening]  # the jambs' bearings and the opening, scanner frame
+
+
+def _not_behind(found: list[Sighting], scanner_x_m: float) -> list[Sighting]:
+    """Drop openings seen through a nearer one: they belong to the next room."""
+
+    def dist(o: Opening) -> float:
+        return math.hypot(o.x - scanner_x_m, o.y)
+
+    keep = []
+    for lo, hi, o in found:
+        bearing = math.atan2(o.y, o.x - scanner_x_m)
+        behind = any(
+            min(lo2, hi2) <= bearing <= max(lo2, hi2) and dist(o2) < dist(o)
+            for lo2, hi2, o2 in found
+            if o2 is not o
+        )
+        if not behind:
+            keep.append((lo, hi, o))
+    return keep
+
+
+def _far_jamb(
+    r: npt.NDArray[np.float64],
+    xs: npt.NDArray[np.float64],
+    ys: npt.NDArray[np.float64],
+    i: int,
+    cfg: OpeningConfig,
+) -> tuple[int, Opening] | None:
+    """The first falling edge j after jamb i that closes a doorway-sized gap seen through."""
+    p = np.array([xs[i], ys[i]])
+    for j in range(i + 2, r.shape[0]):
+        if r[j - 1] - r[j] < 0.5 * cfg.see_through_m or r[j] > r[i] + cfg.max_width_m:
+            continue  # not a falling edge back onto this wall: still looking through the gap
+        q = np.array([xs[j], ys[j]])
+        width = float(np.hypot(*(q - p)))
+        if width > cfg.max_width_m:
+            return None
+        if width < cfg.min_width_m:
+            continue  # something seen through the gap, not its far jamb
+        t = (q - p) / width
+        nrm = np.array([t[1], -t[0]])
+        c = 0.5 * (p + q)
+        if float(np.dot(nrm, c)) < 0:  # point away from the robot: out of the room
+            nrm = -nrm
+        # every beam between the jambs passes the jamb line; most of them by see_through_m
+        depth = (xs[i + 1 : j] - p[0]) * nrm[0] + (ys[i + 1 : j] - p[1]) * nrm[1]
+        if depth.min() < -0.1 or float(np.median(depth)) < cfg.see_through_m:
+            return None
+        return j, Opening(float(c[0]), float(c[1]), float(nrm[0]), float(nrm[1]), width)
+    return None
+
+
+def _to_odom(o: Opening, pose: OdomPose) -> Opening:
+    cx, cy = pose.to_odom(o.x, o.y)
+    ch, sh = math.cos(pose.yaw), math.sin(pose.yaw)
+    return replace(o, x=cx, y=cy, nx=ch * o.nx - sh * o.ny, ny=sh * o.nx + ch * o.ny)
+
+
+@dataclass
+class OpeningMemory:
+    """The openings of the current room, merged over scans; cleared when the room changes."""
+
+    cfg: OpeningConfig = field(default_factory=OpeningConfig)
+    openings: list[Opening] = field(default_factory=list)
+    _next_id: int = 1
+
+    def clear(self) -> None:
+        self.openings.clear()
+
+    def add(self, found: list[Opening]) -> None:
+        for o in found:
+            k = self._nearest(o.x, o.y)
+            if k is None:
+                self.openings.append(replace(o, id=self._next_id))
+                self._next_id += 1
+                continue
+            m = self.openings[k]
+            w = m.sightings
+            # running mean of the centre and normal: later, nearer sightings refine the first
+            nx, ny = (m.nx * w + o.nx) / (w + 1), (m.ny * w + o.ny) / (w + 1)
+            norm = math.hypot(nx, ny) or 1.0
+            self.openings[k] = replace(
+                m,
+                x=(m.x * w + o.x) / (w + 1),
+                y=(m.y * w + o.y) / (w + 1),
+                nx=nx / norm,
+                ny=ny / norm,
+                width=(m.width * w + o.width) / (w + 1),
+                sightings=min(w + 1, 50),
+            )
+
+    def reject(self, opening_id: int) -> None:
+        self.openings = [replace(o, rejected=True) if o.id == opening_id else o for o in self.openings]
+
+    def reject_near(self, x: float, y: float, radius: float) -> None:
+        """The doorway the robot just came through is not an exit to look for."""
+        self.openings = [
+            replace(o, rejected=True) if math.hypot(o.x - x, o.y - y) <= radius else o for o in self.openings
+        ]
+
+    def candidates(self, pose: OdomPose) -> list[Opening]:
+        """Unrejected openings seen often enough, nearest approach point first."""
+        ok = [o for o in self.openings if not o.rejected and o.sightings >= self.cfg.min_sightings]
+
+        def dist(o: Opening) -> float:
+            ax, ay = o.approach_point(self.cfg.approach_m)
+            return math.hypot(ax - pose.x, ay - pose.y)
+
+        return sorted(ok, key=dist)
+
+    def get(self, opening_id: int) -> Opening | None:
+        return next((o for o in self.openings if o.id == opening_id), None)
+
+    def _nearest(self, x: float, y: float) -> int | None:
+        best, best_d = None, self.cfg.merge_m
+        for k, o in enumerate(self.openings):
+            d = math.hypot(o.x - x, o.y - y)
+            if d <= best_d:
+                best, best_d = k, d
+        return best
