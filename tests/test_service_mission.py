@@ -21,9 +21,12 @@ MISSION_TIMEOUT_S = 600.0  # real time; the lock-step demo mission needs a few s
 
 @pytest.mark.slow
 @pytest.mark.skip(
-    reason="waits for the goal-view stop (app/mission.py, app/policy.py: final goal rule m_s >= 0.3 at the "
-    "goal picture's scale and bearing), which the lead is still fixing; the mission reaches the packing "
-    "room but does not declare goal_reached. Un-skip when `roomnav demo --mission` stops at the goal."
+    reason="two things stop it today: (1) the goal-view stop (final goal rule m_s >= 0.3 at the goal "
+    "picture's "
+    "scale and bearing, app/mission.py and app/policy.py) that the lead is still fixing; (2) on the shared "
+    "2-core development machine real-time control cycles reach 250-480 ms during seek_transit (camera render "
+    "+ RoomNet under load), past the emulated drives' 0.35 s RPDO deadline: EMCY 0x8250, fault, and the "
+    "re-activation starts a new simulated world at the dock. Measured 2026-12 in one 7-minute run."
 )
 def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
     listener = NotifyListener(tmp_path / "notify.sock")
