@@ -92,7 +92,11 @@ def test_install_into_a_prefix(installed: tuple[Path, str]) -> None:
     assert check.returncode == 0 and check.stdout.strip().endswith(": OK"), check.stderr
     # The installed copy runs, not this checkout.
     where = subprocess.run(
-        [str(prefix / "opt/roomnav/venv/bin/python"), "-c", "import app.service; print(app.service.__file__)"],
+        [
+            str(prefix / "opt/roomnav/venv/bin/python"),
+            "-c",
+            "import app.service; print(app.service.__file__)",
+        ],
         capture_output=True,
         text=True,
         timeout=60,
@@ -117,18 +121,24 @@ def test_install_again_keeps_the_robots_config(installed: tuple[Path, str]) -> N
 
 
 def test_bad_options_are_one_line() -> None:
-    proc = subprocess.run(["bash", str(SYSTEMD / "install.sh"), "--frobnicate"], capture_output=True, text=True)
+    proc = subprocess.run(
+        ["bash", str(SYSTEMD / "install.sh"), "--frobnicate"], capture_output=True, text=True
+    )
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--frobnicate" in proc.stderr
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed (Debian: systemd)")
+@pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed (Debian: systemd)"
+)
 def test_systemd_analyze_verify(installed: tuple[Path, str], tmp_path: Path) -> None:
     prefix, _ = installed
     # verify checks that ExecStart exists: point it at the binary installed in the prefix.
     unit = (prefix / "etc/systemd/system/roomnav.service").read_text()
     copy = tmp_path / "roomnav.service"
     copy.write_text(unit.replace("/opt/roomnav/", f"{prefix}/opt/roomnav/"))
-    proc = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=60
+    )
     # verify exits 0 on unknown keys and bad values: any line about our unit is a failure.
     complaints = [line for line in (proc.stdout + proc.stderr).splitlines() if "roomnav" in line]
     assert proc.returncode == 0 and not complaints, proc.stdout + proc.stderr
