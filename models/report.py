@@ -53,7 +53,7 @@ def render_markdown(report: Mapping[str, Any], pngs: Mapping[str, str]) -> str:
         "",
         f"Backbone `{bb['name']}` at {bb['input_size'][0]}x{bb['input_size'][1]} (H x W), "
         f"feature {bb['feature_dim']}, {bb['parameters']:,} parameters, "
-        f"{'trained here' if bb['trained'] else 'frozen'}.",
+        f"{_backbone_origin(bb)}.",
         f"Memories: n1 = {t['n1']} every t1 = {t['t1']} s (LSTM), n2 = {t['n2']} every t2 = {t['t2']} s "
         f"(attention); transit = +-{report['transit_window_s']} s around a room change.",
         f"Held-out: {', '.join(report['data']['val']['recordings'])} "
@@ -77,3 +77,10 @@ def render_markdown(report: Mapping[str, Any], pngs: Mapping[str, str]) -> str:
     for name, png in pngs.items():
         lines += ["", f"![{_TITLES[name]}]({png})"]
     return "\n".join(lines) + "\n"
+
+
+def _backbone_origin(bb: dict[str, Any]) -> str:
+    stage1 = bb.get("stage1") or {}
+    if "from" in stage1:
+        return f"trained in {stage1['from']} (reused, frozen here)"
+    return "trained here" if bb["trained"] else "frozen"

@@ -79,6 +79,7 @@ class TrainConfig:
     backbone: str = "small"  # small | vgg16
     backbone_weights: str | None = None  # vgg16: torchvision-format state dict (vgg16-397923af.pth)
     finetune: bool = False  # vgg16: train the backbone too (the paper keeps it frozen)
+    backbone_from: str | None = None  # a training run whose backbone is reused as is (no stage 1)
     input_size: tuple[int, int] | None = None  # (H, W); None = the backbone's default
     timing: MemoryTiming = field(default_factory=MemoryTiming)  # n1, t1, n2, t2
     frame_interval_s: float = 0.1
@@ -106,7 +107,7 @@ class TrainConfig:
 
     @property
     def trains_backbone(self) -> bool:
-        return self.backbone == "small" or self.finetune
+        return (self.backbone == "small" or self.finetune) and self.backbone_from is None
 
 
 @dataclass(frozen=True, slots=True)
@@ -427,10 +428,13 @@ def train(
         **cfg.timing.as_dict(),
     )
     rng = np.random.default_rng([cfg.seed, 1])
-    backbone = build_backbone(cfg.backbone, cfg.backbone_weights)
+    stage1: dict[str, Any] | None = None
+    if cfg.backbone_from is not None:
+        backbone, stage1 = _reused_backbone(Path(cfg.backbone_from), cfg, classes)
+    else:
+        backbone = build_backbone(cfg.backbone, cfg.backbone_weights)
     backbone.set_trainable(False)
     backbone.eval()
-    stage1: dict[str, Any] | None = None
     if cfg.trains_backbone:
         stage1 = train_backbone(backbone, train_drives, val_drives, len(classes), cfg, rng)
 
@@ -511,6 +515,25 @@ def train(
         **{f"{m}_accuracy": round(r["accuracy"], 4) for m, r in results.items()},
     )
     return TrainResult(out, checkpoint, report)
+
+
+def _reused_backbone(run: Path, cfg: TrainConfig, classes: Sequence[str]) -> tuple[Backbone, dict[str, Any]]:
+    """The trained backbone of another run (``backbone_from``): same backbone, input size and
+    classes, else a TrainError naming the run. Its stage-1 record is kept, with where it came from."""
+    prev = load_checkpoint(run)
+    if prev.config.backbone != cfg.backbone or prev.config.size != cfg.size:
+        raise TrainError(
+            f"{run}: its backbone is {prev.config.backbone} at {prev.config.size}, "
+            f"this run wants {cfg.backbone} at {cfg.size}"
+        )
+    if list(prev.classes) != list(classes):
+        raise TrainError(f"{run}: trained for classes {list(prev.classes)}, this map has {list(classes)}")
+    try:
+        report = json.loads((run / "report.json").read_text(encoding="utf-8"))
+        previous = report["backbone"]["stage1"]
+    except (OSError, ValueError, KeyError, TypeError):
+        previous = None
+    return prev.backbone, {"from": str(run), "stage1": previous}
 
 
 def _split_entries(part: Sequence[Drive], loaded: Sequence[Drive]) -> list[dict[str, Any]]:

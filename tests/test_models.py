@@ -364,3 +364,28 @@ def test_ablations_on_other_recordings_reproduce_the_report(tmp_path: Path) -> N
     assert set(result["per_recording"]) == {recs[2].stem}
     text = ablation_text(result)
     assert "single-frame (backbone + linear)" in text and "base" in text
+
+
+def test_heads_retrain_on_the_backbone_of_another_run(tmp_path: Path) -> None:
+    from models.train import TrainError, load_checkpoint, train
+
+    site, recs = make_site(tmp_path, drives=2, seconds=4.0)
+    first = train(site, recs, tiny_config(backbone_epochs=1, head_epochs=1), out_dir=tmp_path / "a")
+    again = train(
+        site,
+        recs,
+        tiny_config(head_epochs=2, backbone_from=str(first.out_dir)),
+        out_dir=tmp_path / "b",
+    )
+    a, b = load_checkpoint(first.out_dir), load_checkpoint(again.out_dir)
+    for k, v in a.backbone.state_dict().items():
+        assert torch.equal(v, b.backbone.state_dict()[k]), k
+    assert again.report["backbone"]["stage1"]["from"] == str(first.out_dir)
+    assert "reused, frozen here" in (again.out_dir / "report.md").read_text()
+    with pytest.raises(TrainError, match=r"a: its backbone is small at \(48, 64\), this run wants small"):
+        train(
+            site,
+            recs,
+            tiny_config(input_size=(32, 48), backbone_from=str(first.out_dir)),
+            out_dir=tmp_path / "c",
+        )

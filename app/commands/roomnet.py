@@ -35,7 +35,7 @@ from app.perception import (
 )
 from app.recording import METADATA_RECORDING, RecordingError, RecordingReader
 
-EVAL_ACTION_MODULES: tuple[str, ...] = ("models.ablation",)  # torch only when run
+EVAL_ACTION_MODULES: tuple[str, ...] = ("models.ablation", "app.eval_missions")  # torch only when run
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -60,6 +60,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="vgg16: torchvision state dict (vgg16-397923af.pth)",
     )
     t.add_argument("--finetune", action="store_true", help="vgg16: train the backbone too (paper: frozen)")
+    t.add_argument(
+        "--backbone-from",
+        type=Path,
+        default=None,
+        metavar="RUN",
+        help="reuse the trained backbone of this run folder (skips stage 1; heads only)",
+    )
     t.add_argument("--input-size", type=_size, default=None, metavar="HxW", help="e.g. 120x160 or 224x224")
     t.add_argument("--epochs", type=int, default=None, help="backbone epochs (12)")
     t.add_argument("--head-epochs", type=int, default=None, help="head epochs (15)")
@@ -166,6 +173,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         backbone=args.backbone,
         backbone_weights=str(args.backbone_weights) if args.backbone_weights else None,
         finetune=args.finetune or None,
+        backbone_from=str(args.backbone_from) if args.backbone_from else None,
         input_size=args.input_size,
         timing=timing,
         backbone_epochs=args.epochs,
