@@ -30,14 +30,18 @@ FloatArray = npt.NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True)
 class HomingConfig:
-    min_inliers: int = 15  # fewer PnP inliers give metre-scale errors (measured in the simulator)
+    min_inliers: int = 20  # fewer PnP inliers give metre-scale errors (measured in the simulator)
+    max_scale_error: float = 0.35  # the solved distances must agree with the keypoints' spread ratio
+    agree_m: float = 0.4  # fused: the largest group of estimates within this of one another ...
+    min_agreeing: int = 3  # ... with at least this many members is the goal (the rest are outliers)
+    max_range_m: float = 6.0  # estimates of a goal farther than this are dropped
     min_inlier_ratio: float = 0.3  # inliers / matched pairs with depth
     reprojection_px: float = 3.0  # PnP RANSAC threshold at the matcher's working size
     min_depth_m: float = 0.2
     max_depth_m: float = 8.0
     camera_x_m: float = 0.25  # the camera sits this far ahead of the axle, on the centre line
-    keep_s: float = 6.0  # estimates older than this are dropped (odometry drifts)
-    keep: int = 7  # at most this many recent estimates are fused
+    keep_s: float = 60.0  # estimates older than this are dropped (odometry drifts, slowly, in one room)
+    keep: int = 10  # at most this many recent estimates are kept: the nearest, most accurate vote
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,7 +103,24 @@ def relative_goal_pose(
     if not found or n < cfg.min_inliers or n < cfg.min_inlier_ratio * int(ok.sum()):
         return None
     rot, _ = cv2.Rodrigues(rvec)
-    centre = -rot.T @ np.asarray(tvec, dtype=np.float64).ravel()  # goal camera in the query camera frame
+    t = np.asarray(tvec, dtype=np.float64).ravel()
+    idx = np.asarray(inliers).ravel()
+    pts = x3[idx]
+    in_goal = pts @ rot.T + t  # the inlier points in the goal camera's frame
+    if (in_goal[:, 2] <= cfg.min_depth_m).any():
+        return None  # points behind the goal camera: a mirrored solution
+    # Distances from the goal camera vs from this one must match how much larger the same
+    # keypoints spread in this image than in the goal picture (a far-off PnP minimum does not).
+    d_query = float(np.median(np.linalg.norm(pts, axis=1)))
+    d_goal = float(np.median(np.linalg.norm(in_goal, axis=1)))
+    q_in, g_in = query_px[ok][idx], goal_px[ok][idx]
+    spread_q = float(np.median(np.linalg.norm(q_in - q_in.mean(axis=0), axis=1)))
+    spread_g = float(np.median(np.linalg.norm(g_in - g_in.mean(axis=0), axis=1)))
+    if spread_q <= 0 or spread_g <= 0:
+        return None
+    if abs((d_goal / d_query) / (spread_q / spread_g) - 1.0) > cfg.max_scale_error:
+        return None
+    centre = -rot.T @ t  # goal camera in the query camera frame
     axis = rot.T @ np.array([0.0, 0.0, 1.0])  # goal optical axis in the query camera frame
     # camera frame: x right, y down, z ahead -> robot frame: x ahead, y left
     dyaw = math.atan2(-axis[0], axis[2])
@@ -117,8 +138,10 @@ class GoalHoming:
     def reset(self) -> None:
         self._est.clear()
 
-    def add(self, now: float, pose: OdomPose, rel: tuple[float, float, float, int]) -> GoalEstimate:
+    def add(self, now: float, pose: OdomPose, rel: tuple[float, float, float, int]) -> GoalEstimate | None:
         dx, dy, dyaw, n = rel
+        if math.hypot(dx, dy) > self.cfg.max_range_m:
+            return None  # the visual approach closes in first
         x, y = pose.to_odom(dx, dy)
         est = GoalEstimate(now, x, y, pose.yaw + dyaw, n, math.hypot(dx, dy))
         self._est.append(est)
@@ -134,10 +157,18 @@ class GoalHoming:
             self._est.popleft()
         if not self._est:
             return None
-        xs = np.array([e.x for e in self._est])
-        ys = np.array([e.y for e in self._est])
-        ref = self._est[-1].yaw
-        yaws = np.array([ref + wrap(e.yaw - ref) for e in self._est])
+        est = list(self._est)
+        xs = np.array([e.x for e in est])
+        ys = np.array([e.y for e in est])
+        # A wrong solve (a repeated texture, few inliers) lands anywhere; right ones land together.
+        close = np.hypot(xs[:, None] - xs[None, :], ys[:, None] - ys[None, :]) <= self.cfg.agree_m
+        counts = close.sum(axis=1)
+        best = int(np.flatnonzero(counts == counts.max())[-1])  # the most recent of the largest groups
+        agree = close[best]
+        if int(agree.sum()) < self.cfg.min_agreeing:
+            return None  # too few estimates agree yet: keep looking
+        ref = est[best].yaw
+        yaws = np.array([ref + wrap(e.yaw - ref) for e in est])
         last = self._est[-1]
-        return GoalEstimate(last.t, float(np.median(xs)), float(np.median(ys)), float(np.median(yaws)),
-                            last.inliers, last.range_m)
+        return GoalEstimate(last.t, float(np.median(xs[agree])), float(np.median(ys[agree])),
+                            float(np.median(yaws[agree])), last.inliers, last.range_m)

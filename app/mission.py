@@ -34,7 +34,7 @@ from app.navigator import Mode, NavCommand, Navigator, Observation, Target, Targ
 from app.odometry import OdomPose, WheelOdometry, wrap
 from app.openings import OpeningMemory, find_openings
 from app.perception import Perception, RoomEstimate
-from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, visual_twist
+from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.safety import SafetyInterlock, SafetyState
 from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
@@ -57,6 +57,9 @@ GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close
 GOAL_POS_TOL_M = 0.2  # goal reached: a fresh estimate from the goal view puts it this close ...
 GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
 GOAL_FRESH_S = 1.0  # ... made within this long
+GOAL_M_S_AT = 0.25  # ... and the view scores at least this against the goal picture (~0.5 at it)
+GOAL_APPROACH_M_S = 0.2  # goal in sight, no pose estimate yet: close in at this speed
+GOAL_STALE_S = 4.0  # at the estimate with no new estimate for this long: the estimate is dropped
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,10 +189,12 @@ class ControlLoop:
         if rel is not None:
             self.homing.add(now, self.odometry.pose, rel)
 
-    def _at_goal(self, now: float) -> bool:
-        """Homing's stop rule: the fused estimate is reached and a fresh one from the goal view agrees."""
+    def _at_goal(self, now: float, match: MatchResult) -> bool:
+        """Homing's stop rule: a fresh estimate from the goal view puts the goal under the robot, and
+        the view itself looks like the goal picture (m_s: a repeated texture can fool a pose solve,
+        not both)."""
         fresh = self.homing.latest(now, GOAL_FRESH_S)
-        if fresh is None:
+        if fresh is None or match.m_s < GOAL_M_S_AT:
             return False
         pose = self.odometry.pose
         return fresh.range_m <= GOAL_POS_TOL_M and abs(wrap(fresh.yaw - pose.yaw)) <= GOAL_YAW_TOL_RAD
@@ -227,7 +232,10 @@ class ControlLoop:
             self._exit = self.exit_search.update(now, pose, self.openings)
         if self._exit is not None or homing:
             self.search.reset(now)  # moving with a purpose: not yet a reason to scan in place
-        search = self.search.update(now, decision.identified or homing, self._last_bearing)
+        # A goal view is in sight while it scores above m_s0 (the transit tracker's "reached" has no
+        # meaning for the goal: the goal rule decides the stop).
+        in_sight = match.m_s > self.cfg.policy.m_s0 if target.kind == "goal" else decision.identified
+        search = self.search.update(now, in_sight or homing, self._last_bearing)
         # The paper's reached rule; but through a doorway committed to, the robot is past the transit
         # when it is through the doorway (a score dipping at the door frame is not "passed it").
         paper_reached = decision.state.name == "REACHED"
@@ -235,12 +243,13 @@ class ControlLoop:
             # ... or the paper's rule once RoomNet has the robot in the room the edge leads to
             dst = target.edge.dst if target.edge is not None else None
             in_next = estimate is not None and estimate.room_name == dst
-            reached = self._passed or (paper_reached and in_next)
+            # (past the doorway's plane: RoomNet sees the next room from inside the doorway already)
+            reached = self._passed or (paper_reached and in_next and self._passing.along > 0.3)
         else:
             reached = paper_reached
         if target.kind == "goal":
             if self._frame is not None and self._frame.depth is not None:
-                reached = self._streak(self._at_goal(now))
+                reached = self._streak(self._at_goal(now, match))
             else:  # a camera without depth: the image-only rule (score, scale ratio, bearing)
                 reached = self.goal_rule.update(now, match).at_goal
         report = TargetReport(
@@ -366,12 +375,26 @@ class ControlLoop:
         if goal is not None:
             if math.hypot(goal.x - pose.x, goal.y - pose.y) > GOAL_ARRIVE_M:
                 return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
-            return turn_to(pose, goal.yaw, self.exit_search.cfg)
+            if abs(wrap(goal.yaw - pose.yaw)) > GOAL_YAW_TOL_RAD:
+                return turn_to(pose, goal.yaw, self.exit_search.cfg)
+            if self.homing.latest(self._now, GOAL_STALE_S) is None:
+                # at the estimate, facing its way, and the goal view does not confirm it: the
+                # estimate was wrong; forget it and look again
+                log.info("goal_estimate_dropped", x=round(goal.x, 2), y=round(goal.y, 2))
+                self.homing.reset()
+            return Twist()
         if self._exit is not None:
             return self._exit.twist
         if self._passing is not None:
             twist, self._passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
             return twist
+        if self._target_kind == "goal":
+            # in sight, no pose estimate yet (too few matches with depth): close in on the view slowly
+            if match.m_s <= self.cfg.policy.m_s0 or not match.matched:
+                return Twist()
+            b = bearing(match, self.cfg.policy)
+            v = GOAL_APPROACH_M_S * max(0.0, math.cos(b))
+            return Twist(v, steer(match, self.cfg.policy))
         return visual_twist(match, decision, self.cfg.policy)
 
     def _unstick(self, desired: Twist, twist: Twist) -> Twist:
@@ -384,6 +407,10 @@ class ControlLoop:
             self._stuck += 1
         else:
             self._stuck = 0
+        if self._stuck == STUCK_CYCLES and self._target_kind == "goal" and self.homing.fused(self._now):
+            # the estimate is behind an obstacle or outside the room: a wrong estimate
+            log.info("goal_estimate_unreachable")
+            self.homing.reset()
         if self._stuck >= STUCK_CYCLES:
             phase = (self._stuck - STUCK_CYCLES) % (BACK_OFF_CYCLES + TURN_CYCLES)
             if phase < BACK_OFF_CYCLES:

@@ -48,6 +48,8 @@ class Opening:
     sightings: int = 1
     rejected: bool = False
     id: int = 0
+    range_m: float = 1.0  # distance from the scanner when seen (a nearer sighting weighs more)
+    weight: float = 0.0  # sum of the sightings' weights
 
     def approach_point(self, distance: float) -> tuple[float, float]:
         return self.x - distance * self.nx, self.y - distance * self.ny
@@ -134,7 +136,8 @@ def _far_jamb(
         depth = (xs[i + 1 : j] - p[0]) * nrm[0] + (ys[i + 1 : j] - p[1]) * nrm[1]
         if depth.min() < -0.1 or float(np.median(depth)) < cfg.see_through_m:
             return None
-        return j, Opening(float(c[0]), float(c[1]), float(nrm[0]), float(nrm[1]), width)
+        return j, Opening(float(c[0]), float(c[1]), float(nrm[0]), float(nrm[1]), width,
+                          range_m=float(np.hypot(*c)))
     return None
 
 
@@ -158,23 +161,26 @@ class OpeningMemory:
     def add(self, found: list[Opening]) -> None:
         for o in found:
             k = self._nearest(o.x, o.y)
+            wo = 1.0 / max(o.range_m, 0.5) ** 2  # range error grows with range: near sightings count most
             if k is None:
-                self.openings.append(replace(o, id=self._next_id))
+                self.openings.append(replace(o, id=self._next_id, weight=wo))
                 self._next_id += 1
                 continue
             m = self.openings[k]
-            w = m.sightings
-            # running mean of the centre and normal: later, nearer sightings refine the first
-            nx, ny = (m.nx * w + o.nx) / (w + 1), (m.ny * w + o.ny) / (w + 1)
+            w = m.weight
+            t = w + wo
+            nx, ny = (m.nx * w + o.nx * wo) / t, (m.ny * w + o.ny * wo) / t
             norm = math.hypot(nx, ny) or 1.0
             self.openings[k] = replace(
                 m,
-                x=(m.x * w + o.x) / (w + 1),
-                y=(m.y * w + o.y) / (w + 1),
+                x=(m.x * w + o.x * wo) / t,
+                y=(m.y * w + o.y * wo) / t,
                 nx=nx / norm,
                 ny=ny / norm,
-                width=(m.width * w + o.width) / (w + 1),
-                sightings=min(w + 1, 50),
+                width=(m.width * w + o.width * wo) / t,
+                sightings=min(m.sightings + 1, 1000),
+                weight=t,
+                range_m=min(m.range_m, o.range_m),
             )
 
     def reject(self, opening_id: int) -> None:

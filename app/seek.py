@@ -169,6 +169,7 @@ class DoorPass:
         self.approach_m = approach_m
         self.cfg = cfg
         self.entering = False
+        self.along = -math.inf  # the robot's signed distance past the doorway (m), last update
 
     def update(self, pose: OdomPose, opening: Opening | None = None) -> tuple[Twist, bool]:
         """(twist, passed) for this cycle; ``opening`` is the same one, refined by later scans."""
@@ -178,6 +179,7 @@ class DoorPass:
         rx, ry = pose.x - o.x, pose.y - o.y
         along = rx * o.nx + ry * o.ny  # < 0 on the room side
         lateral = -rx * o.ny + ry * o.nx
+        self.along = along
         if along >= cfg.passed_m:
             return Twist(0.0, 0.0), True
         heading_err = wrap(o.facing_yaw - pose.yaw)
@@ -188,7 +190,9 @@ class DoorPass:
             if abs(heading_err) > cfg.line_up_rad:
                 return turn_to(pose, o.facing_yaw, cfg), False
             self.entering = True
-        if abs(lateral) > 2.5 * cfg.line_up_m and along < -0.3:
-            self.entering = False  # pushed off the axis (avoidance, a person): line up again
+        if abs(lateral) > 2.5 * cfg.line_up_m and along < -0.8 * self.approach_m:
+            # pushed off the axis (avoidance, a person) well before the doorway: line up again;
+            # in the doorway there is no room to, and avoidance keeps the frame clear
+            self.entering = False
         s = along + cfg.carrot_m
         return drive_to(pose, o.x + s * o.nx, o.y + s * o.ny, cfg, speed=cfg.pass_speed_m_s), False

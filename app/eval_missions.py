@@ -1,0 +1,307 @@
+"""`roomnav eval missions`: image-goal missions in the simulator, many at once, with a report.
+
+Each episode: a start pose in one room and a goal *picture* taken in another (``app.sim_goals``),
+both drawn from the episode's seed; the robot gets the picture only. Success is the paper's
+question asked strictly: a declared stop within ``success_m`` (0.5 m) of where the picture was
+taken. SPL (success weighted by path length, Anderson et al. 2018) divides the shortest
+collision-free path (grid Dijkstra at the robot's clearance) by the path driven.
+
+Episodes run in worker processes (``--jobs``, one per core): each builds its own simulator and
+onnxruntime session, so results do not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Episode", "EpisodeResult", "plan_episodes", "register_action", "run_episode", "shortest_path_m"]
+
+SUCCESS_M = 0.5
+ROBOT_CLEARANCE_M = 0.35  # grid cells this far from obstacles are drivable for the shortest path
+
+
+@dataclass(frozen=True, slots=True)
+class Episode:
+    world: str
+    variant: str  # "base" = unchanged scene
+    index: int
+    seed: int
+    start_room: str
+    goal_room: str
+    start: tuple[float, float, float]  # x, y, yaw
+    goal: tuple[float, float, float]  # where the goal picture was taken
+    shortest_m: float
+
+
+@dataclass
+class EpisodeResult:
+    episode: Episode
+    success: bool
+    declared: bool
+    final_state: str
+    reason: str
+    time_s: float
+    distance_to_goal_m: float
+    path_m: float
+    spl: float
+    collisions: int
+    interlock_stops: int
+    replans: int
+    wall_s: float
+    tick_p95_ms: float
+    error: str = ""
+    trajectory: list[tuple[float, float, float, str]] = field(default_factory=list)
+
+
+def shortest_path_m(world: Any, start: tuple[float, float], goal: tuple[float, float]) -> float:
+    """Length of the shortest path at ``ROBOT_CLEARANCE_M`` from everything (8-connected grid)."""
+    from app.coverage import ClearanceMap
+
+    cmap = ClearanceMap.of(world)
+    ok = (cmap.room >= 0) & (cmap.clearance >= ROBOT_CLEARANCE_M)
+    s, g = cmap.index(*start), cmap.index(*goal)
+    if s is None or g is None:
+        return math.nan
+    ok[s] = ok[g] = True
+    rows, cols = ok.shape
+    dist = {s: 0.0}
+    queue = [(0.0, s)]
+    steps = [(dj, di, math.hypot(dj, di) * cmap.res) for dj in (-1, 0, 1) for di in (-1, 0, 1) if dj or di]
+    while queue:
+        d, cell = heapq.heappop(queue)
+        if cell == g:
+            return d
+        if d > dist.get(cell, math.inf):
+            continue
+        j, i = cell
+        for dj, di, c in steps:
+            n = (j + dj, i + di)
+            if 0 <= n[0] < rows and 0 <= n[1] < cols and ok[n] and d + c < dist.get(n, math.inf):
+                dist[n] = d + c
+                heapq.heappush(queue, (d + c, n))
+    return math.nan
+
+
+def plan_episodes(world: str, variants: list[str], episodes: int, seed: int) -> list[Episode]:
+    """Start poses and goal views for every variant; the same (start, goal) pairs in each variant,
+    so that the variants differ only in the scene."""
+    from hal.sim.simulator import Simulator
+
+    out: list[Episode] = []
+    with Simulator(world) as sim:
+        rooms = [r.name for r in sim.world.rooms]
+        rng = np.random.default_rng(seed)
+        pairs = []
+        for k in range(episodes):
+            a, b = rng.choice(len(rooms), size=2, replace=False)
+            start_room, goal_room = rooms[int(a)], rooms[int(b)]
+            x, y = sim.world.probe_point(start_room, 0.7)
+            jitter = rng.uniform(-1.0, 1.0, size=2)
+            sx, sy = x + jitter[0], y + jitter[1]
+            if not sim.world.is_free(sx, sy, 0.6) or sim.world.room_at(sx, sy) != start_room:
+                sx, sy = x, y
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            pairs.append((k, int(rng.integers(1 << 30)), start_room, goal_room, (sx, sy, yaw)))
+    for variant in variants:
+        for k, ep_seed, start_room, goal_room, start in pairs:
+            unset = (0.0, 0.0, 0.0)  # the goal view is drawn in the worker, in the episode's scene
+            out.append(Episode(world, variant, k, ep_seed, start_room, goal_room, start, unset, math.nan))
+    return out
+
+
+def _goal_view(ep: Episode, map_dir: Path, cfg: Any) -> tuple[Any, np.ndarray]:
+    """The goal picture for ``ep``: in its scene variant, confirmed by the map in the right room."""
+    from app.goal import GoalError, resolve_goal
+    from app.matching import FeatureMatcher
+    from app.perception import Perception
+    from app.sim_goals import pick_goal_view
+    from app.topomap import load_map
+    from hal.sim.simulator import Simulator
+
+    topomap = load_map(map_dir)
+    perception = Perception.load(map_dir, threads=1)
+    matcher = FeatureMatcher(cfg.matching)
+
+    def confirmed(image: np.ndarray) -> bool:
+        try:
+            goal = resolve_goal(image, topomap, perception, matcher, m_s_min=cfg.navigator.goal_m_s_min)
+            return goal.room == ep.goal_room
+        except GoalError:
+            return False
+
+    variant = None if ep.variant == "base" else ep.variant
+    with Simulator(ep.world, variant=variant) as sim:
+        view = pick_goal_view(sim, ep.goal_room, np.random.default_rng(ep.seed), accept=confirmed)
+    return view.pose, view.image
+
+
+def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float) -> EpisodeResult:
+    """One episode, in this process (a worker)."""
+    from app.config import load_config
+    from app.log import setup_logging
+    from app.mission import run_sim_mission
+    from hal.sim.geometry import Pose2D
+    from hal.sim.world import load_world
+
+    setup_logging(level="error")
+    t0 = time.perf_counter()
+    md = Path(map_dir)
+    site = md / "roomnav.toml"
+    cfg = load_config(Path(config) if config else (site if site.is_file() else None))
+    try:
+        goal_pose, image = _goal_view(ep, md, cfg)
+        world = load_world(ep.world)
+        shortest = shortest_path_m(world, ep.start[:2], (goal_pose.x, goal_pose.y))
+        goal = (goal_pose.x, goal_pose.y, goal_pose.yaw)
+        ep = Episode(**{**asdict(ep), "goal": goal, "shortest_m": shortest})
+        res = run_sim_mission(
+            cfg, md, world=ep.world, variant=None if ep.variant == "base" else ep.variant,
+            start=Pose2D(*ep.start), goal_image=image, goal_pose=(goal_pose.x, goal_pose.y),
+            max_time_s=max_time_s, seed=ep.seed,
+        )
+    except Exception as exc:  # an episode that cannot run is a failed episode with its reason
+        return EpisodeResult(ep, False, False, "error", "", 0.0, math.inf, 0.0, 0.0, 0, 0, 0,
+                             time.perf_counter() - t0, math.nan, f"{type(exc).__name__}: {exc}")
+    spl = 0.0
+    if res.success and math.isfinite(ep.shortest_m):
+        spl = ep.shortest_m / max(res.path_length_m, ep.shortest_m)
+    ticks = sorted(res.tick_ms)
+    p95 = ticks[int(0.95 * (len(ticks) - 1))] if ticks else math.nan
+    traj = res.trajectory[::10]
+    return EpisodeResult(ep, res.success, res.declared, res.final_state, res.reason, res.sim_time_s,
+                         res.distance_to_goal_m, res.path_length_m, spl, res.collisions, res.interlock_stops,
+                         res.replans, time.perf_counter() - t0, p95, trajectory=traj)
+
+
+def _worker(args: tuple[Episode, str, str | None, float]) -> EpisodeResult:
+    return run_episode(*args)
+
+
+def summarise(results: list[EpisodeResult]) -> list[dict[str, Any]]:
+    rows = []
+    for variant in dict.fromkeys(r.episode.variant for r in results):
+        rs = [r for r in results if r.episode.variant == variant]
+        ok = [r for r in rs if r.success]
+        rows.append({
+            "variant": variant,
+            "episodes": len(rs),
+            "success": len(ok) / len(rs),
+            "spl": float(np.mean([r.spl for r in rs])),
+            "collisions": sum(r.collisions for r in rs),
+            "interlock_stops": sum(r.interlock_stops for r in rs),
+            "time_to_goal_s": float(np.median([r.time_s for r in ok])) if ok else math.nan,
+            "replans": sum(r.replans for r in rs),
+            "final_error_m": float(np.median([r.distance_to_goal_m for r in ok])) if ok else math.nan,
+        })
+    return rows
+
+
+def table(rows: list[dict[str, Any]], method: str = "roomnav") -> str:
+    head = (
+        "| method | variant | episodes | success | SPL | collisions | interlock stops "
+        "| time to goal (median, s) | replans | stop error (median, m) |"
+    )
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        lines.append(
+            f"| {method} | {r['variant']} | {r['episodes']} | {100 * r['success']:.0f} % | {r['spl']:.2f} | "
+            f"{r['collisions']} | {r['interlock_stops']} | {r['time_to_goal_s']:.0f} | {r['replans']} | "
+            f"{r['final_error_m']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def _plots(results: list[EpisodeResult], world: str, out: Path) -> list[Path]:
+    from PIL import ImageDraw
+
+    from app.demo import STATE_COLOURS
+    from hal.sim.plan_view import plan_image, save_png, world_to_pixels
+    from hal.sim.world import load_world
+
+    paths = []
+    w = load_world(world)
+    for variant in dict.fromkeys(r.episode.variant for r in results):
+        image = plan_image(w, title=f"roomnav eval missions: {world} / {variant}")
+        px = world_to_pixels(w)
+        draw = ImageDraw.Draw(image)
+        for r in [r for r in results if r.episode.variant == variant][:6]:
+            for (_, xa, ya, sa), (_, xb, yb, _) in zip(r.trajectory, r.trajectory[1:], strict=False):
+                draw.line([px(xa, ya), px(xb, yb)], fill=STATE_COLOURS.get(sa, (0, 0, 0)), width=3)
+            gx, gy = px(r.episode.goal[0], r.episode.goal[1])
+            colour = (0, 160, 0) if r.success else (220, 0, 0)
+            draw.ellipse([gx - 7, gy - 7, gx + 7, gy + 7], outline=colour, width=3)
+        p = out / f"missions-{world}-{variant}.png"
+        save_png(image, p)
+        paths.append(p)
+    return paths
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from app.demo import demo_map_dir
+
+    map_dir = Path(args.map) if args.map else demo_map_dir(args.world)
+    if not (map_dir / "map.json").is_file():
+        sys.stderr.write(f"roomnav: no map at {map_dir} (give --map, or ship one for {args.world})\n")
+        return 2
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    episodes = plan_episodes(args.world, variants, args.episodes, args.seed)
+    jobs = [(ep, str(map_dir), args.config, args.max_time) for ep in episodes]
+    t0 = time.perf_counter()
+    results: list[EpisodeResult] = []
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=get_context("spawn")) as pool:
+        for r in pool.map(_worker, jobs):
+            results.append(r)
+            e = r.episode
+            mark = "OK  " if r.success else "FAIL"
+            sys.stdout.write(
+                f"{mark} {e.variant:9s} #{e.index:02d} {e.start_room}->{e.goal_room}: {r.final_state}, "
+                f"{r.time_s:.0f} s, stop {r.distance_to_goal_m:.2f} m from the goal, path {r.path_m:.1f} m "
+                f"(shortest {e.shortest_m:.1f}), collisions {r.collisions}, replans {r.replans}"
+                f"{' - ' + (r.error or r.reason) if not r.success else ''}\n"
+            )
+            sys.stdout.flush()
+    rows = summarise(results)
+    text = table(rows)
+    sys.stdout.write("\n" + text + "\n")
+    wall = time.perf_counter() - t0
+    sys.stdout.write(f"\n{len(results)} episodes in {wall:.0f} s wall ({args.jobs} workers)\n")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        plots = _plots(results, args.world, out)
+        (out / f"missions-{args.world}.json").write_text(json.dumps(
+            {"world": args.world, "seed": args.seed, "map": str(map_dir), "summary": rows,
+             "episodes": [{**asdict(r), "trajectory": None} for r in results]}, indent=1, default=str) + "\n")
+        md = [f"# Missions: {args.world}", "",
+              f"`roomnav eval missions --world {args.world} --variants {args.variants} "
+              f"--episodes {args.episodes} "
+              f"--seed {args.seed}`", "", text, ""] + [f"![{p.stem}]({p.name})" for p in plots]
+        (out / f"missions-{args.world}.md").write_text("\n".join(md) + "\n")
+        sys.stdout.write(f"report: {out / f'missions-{args.world}.md'}\n")
+    return 0
+
+
+def register_action(actions: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = actions.add_parser("missions", help="image-goal missions in the simulator: success, SPL, collisions")
+    p.add_argument("--world", default="warehouse-4")
+    p.add_argument("--map", default=None, help="map directory (default: the shipped map of --world)")
+    p.add_argument("--config", default=None, help="TOML configuration (default: the map's roomnav.toml)")
+    p.add_argument("--variants", default="base,moved,obstacles,covered,dim")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per variant")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=2, help="worker processes (one per core)")
+    p.add_argument("--max-time", type=float, default=400.0, help="simulated seconds per episode")
+    p.add_argument("--out", default="reports", help="folder for the Markdown report, JSON and plots")
+    p.set_defaults(func=_cmd)
