@@ -103,7 +103,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     cfg = _config(args)
     _setup_logs(cfg, args)
-    if not args.mission:
+    if args.hardware:
         from app import hal_demo
 
         return hal_demo.main(cfg, duration_s=args.duration, out_dir=Path(args.out))
@@ -162,11 +162,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
     b.set_defaults(func=_cmd_bench, quiet_logs=True)
 
-    m = with_config(sub.add_parser("demo", help="the hardware-layer demo; --mission: the sim mission (WIP)"))
+    m = with_config(sub.add_parser("demo", help="the image-goal mission in the simulated warehouse-4"))
     m.add_argument("--variant", default=None, help="a changed scene: moved, obstacles, covered, dim")
     m.add_argument("--max-time", type=float, default=600.0, help="simulated seconds before giving up")
     m.add_argument(
-        "--mission", action="store_true", help="the mission in the simulated warehouse-4 (not finished)"
+        "--hardware", action="store_true", help="the hardware-layer demo instead (drivers against emulators)"
     )
     m.add_argument("--duration", type=float, default=3.0, help="hardware demo: seconds")
     m.add_argument("--out", default="out/demo", help="folder for the demo's outputs")

@@ -1,7 +1,8 @@
 """`roomnav demo`: a whole mission in the simulated warehouse-4, given only a picture of the goal.
 
-The robot starts in the loading dock; the goal is a picture of the packing room from the shipped
-map. It runs init_rotate, classify, plan, seek transit, reached ... goal reached through the real
+The robot starts in the loading dock; the goal is a picture of a place in the packing room (a
+view rendered at a seeded pose that the robot is never told; success is a declared stop within
+0.5 m of it). It runs init_rotate, classify, plan, seek transit, reached ... goal reached through the real
 drivers (CiA-402 client on a virtual CAN bus, S300 reader on telegram bytes, the interlock in
 front of the drives), printing every state change, then writes a top-down trajectory PNG with
 the states coloured and a JSON-lines log of the mission.
@@ -12,8 +13,10 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
-from PIL import ImageDraw
+import numpy as np
+from PIL import Image, ImageDraw
 
 from app.config import Config
 from app.mission import CycleReport, MissionResult, run_sim_mission
@@ -22,6 +25,7 @@ DEMO_MAPS = Path(__file__).resolve().parent / "demo_maps"
 DEMO_WORLD = "warehouse-4"
 DEMO_START = "dock"
 DEMO_GOAL_ROOM = "packing"
+DEMO_GOAL_SEED = 0  # which view of the packing room is the goal picture
 
 STATE_COLOURS: dict[str, tuple[int, int, int]] = {
     "init_rotate": (128, 0, 160),
@@ -54,7 +58,13 @@ def _say(text: str) -> None:
     sys.stdout.flush()
 
 
-def draw_trajectory(result: MissionResult, world_name: str, variant: str | None, out_png: Path) -> None:
+def draw_trajectory(
+    result: MissionResult,
+    world_name: str,
+    variant: str | None,
+    out_png: Path,
+    goal: tuple[float, float] | None = None,
+) -> None:
     from hal.sim.plan_view import plan_image, save_png, world_to_pixels
     from hal.sim.world import load_world
 
@@ -65,6 +75,10 @@ def draw_trajectory(result: MissionResult, world_name: str, variant: str | None,
     draw = ImageDraw.Draw(image)
     for (_, xa, ya, state), (_, xb, yb, _) in zip(result.trajectory, result.trajectory[1:], strict=False):
         draw.line([px(xa, ya), px(xb, yb)], fill=STATE_COLOURS.get(state, (0, 0, 0)), width=5)
+    if goal is not None:
+        gx, gy = px(*goal)
+        draw.ellipse([gx - 9, gy - 9, gx + 9, gy + 9], outline=(0, 120, 0), width=3)
+        draw.text((gx + 11, gy - 6), "goal picture", fill=(0, 90, 0))
     x, y = 10, image.height - 24
     for state in dict.fromkeys(s for *_, s in result.trajectory):
         draw.rectangle([x, y, x + 18, y + 12], fill=STATE_COLOURS.get(state, (0, 0, 0)))
@@ -81,28 +95,59 @@ def demo_config(map_dir: Path) -> Config:
     return load_config(site if site.is_file() else None)
 
 
+def demo_goal(map_dir: Path, cfg: Config, variant: str | None) -> tuple[Any, np.ndarray]:
+    """The demo's goal picture: a view of the packing room, confirmed by the map (seeded: the same
+    picture every run). Returns (the pose it was taken at, the RGB image)."""
+    from app.goal import GoalError, resolve_goal
+    from app.matching import FeatureMatcher
+    from app.perception import Perception
+    from app.sim_goals import pick_goal_view
+    from app.topomap import load_map
+    from hal.sim.simulator import Simulator
+
+    topomap = load_map(map_dir)
+    perception = Perception.load(map_dir, threads=1)
+    matcher = FeatureMatcher(cfg.matching)
+
+    def confirmed(image: np.ndarray) -> bool:
+        try:
+            goal = resolve_goal(image, topomap, perception, matcher, m_s_min=cfg.navigator.goal_m_s_min)
+        except GoalError:
+            return False
+        return goal.room == DEMO_GOAL_ROOM
+
+    with Simulator(DEMO_WORLD, variant=variant) as sim:
+        view = pick_goal_view(sim, DEMO_GOAL_ROOM, np.random.default_rng(DEMO_GOAL_SEED), accept=confirmed)
+    return view.pose, view.image
+
+
 def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: float = 600.0) -> int:
     map_dir = demo_map_dir()
+    if not (map_dir / "map.json").is_file():
+        _say(f"roomnav demo: the shipped demo map is missing ({map_dir}); rebuild: app/demo_maps/rebuild.sh")
+        return 2
     if cfg is None:
         cfg = demo_config(map_dir)
-    if not (map_dir / "map.json").is_file():
-        _say(f"roomnav demo: the shipped demo map is missing ({map_dir}); see README 'Rebuild the demo map'")
-        return 2
-    goal_id = goal_image_for(map_dir, DEMO_GOAL_ROOM)
-    _say(
-        f"roomnav demo: {DEMO_WORLD}{' (' + variant + ')' if variant else ''}, start in the {DEMO_START}, "
-        f"goal: picture {goal_id} of the {DEMO_GOAL_ROOM} room"
-    )
     out_dir.mkdir(parents=True, exist_ok=True)
-    last = {"state": "", "room": ""}
+    goal_pose, goal_image = demo_goal(map_dir, cfg, variant)
+    goal_png = out_dir / "goal.png"
+    Image.fromarray(goal_image).save(goal_png)
+    _say(
+        f"roomnav demo: {DEMO_WORLD}{' (' + variant + ')' if variant else ''}: the robot starts in the "
+        f"{DEMO_START}; its goal is the picture {goal_png} (taken in the {DEMO_GOAL_ROOM} room at "
+        f"x {goal_pose.x:.2f} y {goal_pose.y:.2f}; the robot is given only the picture)"
+    )
+    last = {"state": "", "activity": ""}
 
     def progress(r: CycleReport) -> None:
+        activity = r.activity.split(" at (")[0]
         if r.state != last["state"]:
             _say(f"[{r.now:6.1f} s] {r.state:13s} {r.reason}")
-            last["state"] = r.state
-        elif r.room != last["room"] and r.room:
-            _say(f"[{r.now:6.1f} s]   RoomNet: {r.room}  (m_s {r.m_s:.2f})")
-        last["room"] = r.room
+        elif activity != last["activity"] and not activity.startswith("homing:"):
+            _say(f"[{r.now:6.1f} s]   {activity}  (room {r.room or '-'}, m_s {r.m_s:.2f})")
+        elif activity.startswith("homing:") and not last["activity"].startswith("homing:"):
+            _say(f"[{r.now:6.1f} s]   {r.activity}")
+        last["state"], last["activity"] = r.state, activity
 
     result = run_sim_mission(
         cfg,
@@ -110,12 +155,13 @@ def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: 
         world=DEMO_WORLD,
         variant=variant,
         start=DEMO_START,
-        goal_image_id=goal_id,
+        goal_image=goal_image,
+        goal_pose=(goal_pose.x, goal_pose.y),
         max_time_s=max_time_s,
         on_cycle=progress,
     )
     png = out_dir / "trajectory.png"
-    draw_trajectory(result, DEMO_WORLD, variant, png)
+    draw_trajectory(result, DEMO_WORLD, variant, png, goal=(goal_pose.x, goal_pose.y))
     log_path = out_dir / "mission.jsonl"
     with log_path.open("w") as f:
         for t, src, dst, trigger, reason in result.transitions:
@@ -124,10 +170,11 @@ def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: 
     p95 = ticks[int(0.95 * (len(ticks) - 1))] if ticks else float("nan")
     _say(
         f"{'GOAL REACHED' if result.success else 'FAILED'}: {result.final_state} in room "
-        f"{result.final_room or '-'} after {result.sim_time_s:.1f} s simulated, "
+        f"{result.final_room or '-'} after {result.sim_time_s:.1f} s simulated, stopped "
+        f"{result.distance_to_goal_m:.2f} m from where the goal picture was taken, "
         f"path {result.path_length_m:.1f} m, collisions {result.collisions}, "
         f"interlock stops {result.interlock_stops}, replans {result.replans}, "
         f"control tick p95 {p95:.1f} ms"
     )
-    _say(f"wrote {png} and {log_path}")
+    _say(f"wrote {png}, {goal_png} and {log_path}")
     return 0 if result.success else 1

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from app.avoidance import avoid, field_guard
+from app.avoidance import avoid, corridor_free, field_guard, scan_points
 from app.config import Config
 from app.goal import Goal
 from app.homing import GoalHoming, HomingConfig, relative_goal_pose
@@ -53,6 +53,10 @@ STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
+VANTAGES = 3  # search: full scans from this many more places before the search is exhausted
+VANTAGE_STEP_M = 3.0  # ... each at most this far from the last
+ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
+PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
 GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close, then turn to its yaw
 GOAL_POS_TOL_M = 0.2  # goal reached: a fresh estimate from the goal view puts it this close ...
 GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
@@ -112,6 +116,10 @@ class ControlLoop:
         self._last_scan = -1
         self._exit: ExitCommand | None = None
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
+        self._passing_since = 0.0
+        self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
+        self._looked: list[tuple[float, float]] = []  # where full scans found nothing
+        self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
         self._passed = False
         self._frame: Frame | None = None
         self._target_kind = ""
@@ -167,14 +175,63 @@ class ControlLoop:
         self.openings.clear()
         self._passing = None
         self._passed = False
+        self._in_next = 0
+        self._vantage = None
+        self._looked = []
         self._entry = (self.odometry.pose.x, self.odometry.pose.y) if came_through else None
+
+    def _new_vantage(self, now: float) -> bool:
+        """A full scan in place found nothing: look from elsewhere in the room (up to
+        ``VANTAGES`` places: the open direction farthest from where it already looked) before
+        the navigator is told the search is exhausted."""
+        scan = self.lidar.latest()
+        if scan is None or len(self._looked) > VANTAGES:
+            return False
+        pose = self.odometry.pose
+        self._looked.append((pose.x, pose.y))
+        pts = scan_points(scan, self.cfg.safety.footprint, 8.0)
+        headings = np.radians(np.arange(-135.0, 136.0, 10.0))
+        free = corridor_free(pts, headings, self.cfg.safety.footprint.half_width_m + 0.1,
+                             self.cfg.safety.footprint.front_m)
+        best, best_score = None, 0.0
+        for h, f in zip(headings, free, strict=True):
+            d = min(float(f) - 0.6, VANTAGE_STEP_M)
+            if d < 1.0:
+                continue
+            x, y = pose.to_odom(d * math.cos(h), d * math.sin(h))
+            score = min(math.hypot(x - lx, y - ly) for lx, ly in self._looked)
+            if score > best_score:
+                best, best_score = (x, y), score
+        if best is None:
+            return False
+        self._vantage = best
+        self.search.reset(now)
+        log.info("search_vantage", x=round(best[0], 2), y=round(best[1], 2), looked=len(self._looked))
+        return True
+
+    def _arrived(self, target: Target, estimate: RoomEstimate | None) -> bool:
+        """The plan's next room, seen steadily by RoomNet (not in a doorway): the transit is behind
+        the robot whichever way it came (a doorway the scan missed, a push through the door)."""
+        nav = self.cfg.navigator
+        dst = target.edge.dst if target.kind == "transit" and target.edge is not None else None
+        # Only while passing a doorway it committed to: standing before a doorway, the camera sees
+        # the next room through it and RoomNet says so (not a transit view: it was not trained there).
+        steady = (
+            self._passing is not None
+            and estimate is not None
+            and estimate.room_name == dst
+            and float(estimate.belief.max()) >= nav.belief_min
+            and estimate.transit_p < nav.transit_max
+        )
+        self._in_next = self._in_next + 1 if steady else 0
+        return self._in_next >= ARRIVED_CYCLES
 
     def _observe_openings(self, pose: OdomPose) -> None:
         scan = self.lidar.latest()
         if scan is None or scan.scan_number == self._last_scan:
             return
         self._last_scan = scan.scan_number
-        self.openings.add(find_openings(scan, pose, self._scanner_x, self.openings.cfg))
+        self.openings.add(find_openings(scan, pose, self._scanner_x, self.openings.cfg), pose)
         if self._entry is not None:
             self.openings.reject_near(*self._entry, ENTRY_REJECT_M)
 
@@ -228,9 +285,14 @@ class ControlLoop:
                 o = opening_for_bearing(pose, self.openings, -b, self.exit_search.cfg)
                 if o is not None:
                     self._passing = DoorPass(o, self.openings.cfg.approach_m, self.exit_search.cfg)
+                    self._passing_since = now
         else:
             self._exit = self.exit_search.update(now, pose, self.openings)
-        if self._exit is not None or homing:
+        if self._vantage is not None:
+            vx, vy = self._vantage
+            if math.hypot(vx - pose.x, vy - pose.y) < 0.3 or decision.identified or homing:
+                self._vantage = None
+        if self._exit is not None or homing or self._passing is not None or self._vantage is not None:
             self.search.reset(now)  # moving with a purpose: not yet a reason to scan in place
         # A goal view is in sight while it scores above m_s0 (the transit tracker's "reached" has no
         # meaning for the goal: the goal rule decides the stop).
@@ -239,7 +301,15 @@ class ControlLoop:
         # The paper's reached rule; but through a doorway committed to, the robot is past the transit
         # when it is through the doorway (a score dipping at the door frame is not "passed it").
         paper_reached = decision.state.name == "REACHED"
-        if self._passing is not None:
+        arrived = self._arrived(target, estimate)
+        if self._passing is not None and now - self._passing_since > PASS_TIMEOUT_S:
+            # committed to an opening that leads nowhere (a gap between boxes seen through a door)
+            log.info("door_pass_abandoned", opening=self._passing.opening.id)
+            self.openings.reject(self._passing.opening.id)
+            self._passing = None
+        if arrived:
+            reached = True  # RoomNet has the robot in the room this edge leads to, steadily
+        elif self._passing is not None:
             # ... or the paper's rule once RoomNet has the robot in the room the edge leads to
             dst = target.edge.dst if target.edge is not None else None
             in_next = estimate is not None and estimate.room_name == dst
@@ -258,7 +328,7 @@ class ControlLoop:
             identified=decision.identified,
             reached=reached,
             searching=search.action is SearchAction.TURN,
-            exhausted=search.action is SearchAction.INIT_ROTATE,
+            exhausted=search.action is SearchAction.INIT_ROTATE and not self._new_vantage(now),
         )
         return report, match, (decision, search)
 
@@ -335,6 +405,8 @@ class ControlLoop:
             goal = self.homing.fused(self._now)
             if goal is not None:
                 return f"homing: goal estimate {math.hypot(goal.x - pose.x, goal.y - pose.y):.2f} m away"
+        if self._vantage is not None:
+            return f"search: to a new vantage point ({self._vantage[0]:.1f}, {self._vantage[1]:.1f})"
         if self._passing is not None:
             o = self._passing.opening
             return f"passing opening {o.id} at ({o.x:.1f}, {o.y:.1f})"
@@ -385,6 +457,8 @@ class ControlLoop:
             return Twist()
         if self._exit is not None:
             return self._exit.twist
+        if self._vantage is not None:
+            return drive_to(pose, *self._vantage, self.exit_search.cfg)
         if self._passing is not None:
             twist, self._passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
             return twist

@@ -158,7 +158,15 @@ class OpeningMemory:
     def clear(self) -> None:
         self.openings.clear()
 
-    def add(self, found: list[Opening]) -> None:
+    def add(self, found: list[Opening], pose: OdomPose | None = None) -> None:
+        """Merge one scan's openings (seen from ``pose``): an opening seen through a known nearer
+        one belongs to the next room and is dropped, now or when the nearer one turns up."""
+        if pose is not None:
+            known = [k for k in self.openings if k.sightings >= self.cfg.min_sightings] + found
+            found = [o for o in found if not any(_through(pose, o, k) for k in known if k is not o)]
+            self.openings = [
+                m for m in self.openings if not any(_through(pose, m, k) for k in found if k is not m)
+            ]
         for o in found:
             k = self._nearest(o.x, o.y)
             wo = 1.0 / max(o.range_m, 0.5) ** 2  # range error grows with range: near sightings count most
@@ -212,3 +220,19 @@ class OpeningMemory:
             if d <= best_d:
                 best, best_d = k, d
         return best
+
+
+def _through(pose: OdomPose, o: Opening, k: Opening) -> bool:
+    """True when the line of sight from ``pose`` to ``o``'s centre passes through opening ``k``
+    (nearer than ``o``): ``o`` was seen through ``k``."""
+    dx, dy = o.x - pose.x, o.y - pose.y
+    # k's span: centre +- width/2 along its tangent (-ny, nx)
+    tx, ty = -k.ny, k.nx
+    den = dx * ty - dy * tx
+    if abs(den) < 1e-9:
+        return False
+    # pose + s * d = k + u * t  ->  solve for s (along the sight line) and u (along k)
+    rx, ry = k.x - pose.x, k.y - pose.y
+    s = (rx * ty - ry * tx) / den
+    u = (rx * dy - ry * dx) / den
+    return 0.05 < s < 0.95 and abs(u) <= 0.5 * k.width

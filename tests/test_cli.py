@@ -87,7 +87,7 @@ def test_bench_hal_prints_throughput_and_round_trip() -> None:
 
 
 def test_hal_demo_runs_to_ok(tmp_path: Path) -> None:
-    proc = run_cli("demo", "--duration", "2", "--out", str(tmp_path))
+    proc = run_cli("demo", "--hardware", "--duration", "2", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads((tmp_path / "hal-demo.json").read_text())
     assert summary["ok"] and summary["recovered"] and "0x2310" in summary["fault_reported"]

@@ -1,8 +1,9 @@
-"""The control loop on the shipped demo map, in the simulator (the first phase of a mission).
+"""Whole missions on the shipped demo map, in the simulator, through the real drivers.
 
-The whole mission does not reach its goal reliably yet (README, "Work in progress"); this checks
-what works end to end through the real drivers: init_rotate turns the robot, RoomNet classifies
-the start room, Dijkstra plans from it, and the loop starts seeking the first transit.
+The first test is the quick one (the first phase: init_rotate, classify, plan); the others run a
+mission to its end: the demo's (dock -> storage -> packing, to a picture of the packing room) and
+a kidnapping (carried into the office while it seeks its first doorway: RoomNet's belief moves
+off the plan, Dijkstra runs again from the office, and the robot still reaches the picture).
 """
 
 from __future__ import annotations
@@ -10,8 +11,11 @@ from __future__ import annotations
 import math
 import re
 
-from app.demo import DEMO_START, demo_config, demo_map_dir, goal_image_for
+import pytest
+
+from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_image_for
 from app.mission import run_sim_mission
+from hal.sim.geometry import Pose2D
 
 
 def test_mission_rotates_classifies_the_start_room_and_plans() -> None:
@@ -31,9 +35,50 @@ def test_mission_rotates_classifies_the_start_room_and_plans() -> None:
     classified = next(reason for _, src, dst, _, reason in result.transitions if src == "classify")
     assert "belief: dock" in classified and "plan dock->" in classified and "->packing" in classified
     assert result.collisions == 0
-    # init_rotate turned the robot in place (measured on its pose) through the interlock and the
-    # real drive client: a full turn, without moving off the spot
+    # init_rotate turned the robot in place (wheel odometry) through the interlock and the real
+    # drive client: a full turn, without moving off the spot (ground truth)
     rotated = next(reason for _, src, dst, _, reason in result.transitions if src == "init_rotate")
-    assert re.match(r"turned (\d+) deg", rotated) and int(re.match(r"turned (\d+)", rotated).group(1)) >= 350
+    m = re.match(r"turned (\d+) deg", rotated)
+    assert m is not None and int(m.group(1)) >= 350
     x0, y0 = result.trajectory[0][1:3]
     assert all(math.hypot(x - x0, y - y0) < 0.05 for _, x, y, s in result.trajectory if s == "init_rotate")
+
+
+@pytest.mark.slow
+def test_demo_mission_reaches_the_goal_picture() -> None:
+    map_dir = demo_map_dir()
+    cfg = demo_config(map_dir)
+    goal_pose, image = demo_goal(map_dir, cfg, None)
+    result = run_sim_mission(
+        cfg, map_dir, world="warehouse-4", variant=None, start=DEMO_START, goal_image=image,
+        goal_pose=(goal_pose.x, goal_pose.y), max_time_s=400.0,
+    )
+    assert result.success, (result.final_state, result.reason, result.distance_to_goal_m)
+    assert result.final_state == "goal_reached" and result.distance_to_goal_m <= 0.5
+    assert result.collisions == 0
+    steps = [(src, dst) for _, src, dst, _, _ in result.transitions]
+    assert ("classify", "seek_transit") in steps and ("approach_goal", "goal_reached") in steps
+    legs = [reason for _, src, dst, _, reason in result.transitions if dst == "reached"]
+    assert any("dock->storage" in r for r in legs) and any("storage->packing" in r for r in legs)
+    assert result.final_room == "packing"
+
+
+@pytest.mark.slow
+def test_kidnapped_robot_replans_from_the_room_it_finds_itself_in() -> None:
+    map_dir = demo_map_dir()
+    cfg = demo_config(map_dir)
+    goal_pose, image = demo_goal(map_dir, cfg, None)
+
+    def kidnap(rig: object) -> None:
+        rig.sim.teleport(Pose2D(2.5, 10.0, -math.pi / 2))  # type: ignore[attr-defined]  # into the office
+
+    result = run_sim_mission(
+        cfg, map_dir, world="warehouse-4", variant=None, start=DEMO_START, goal_image=image,
+        goal_pose=(goal_pose.x, goal_pose.y), max_time_s=500.0, events=[(25.0, kidnap)],
+    )
+    replans = [reason for _, src, dst, _, reason in result.transitions if dst == "replan"]
+    assert replans and "office" in replans[0], result.transitions
+    planned = [reason for _, src, dst, _, reason in result.transitions if src == "replan"]
+    assert any("office->packing" in r for r in planned), planned
+    assert result.replans >= 1
+    assert result.success, (result.final_state, result.reason, result.distance_to_goal_m)
