@@ -1,0 +1,185 @@
+"""Local navigation parts added around the paper's policy: odometry, doorway candidates from the
+scan, the exit search, the lined-up door pass, the protective-field guard and goal homing.
+
+Scans are ray-cast from boxes (tests/test_avoidance.py); goal homing renders the simulator.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from test_avoidance import ray_cast
+
+from app.avoidance import field_guard
+from app.config import AvoidanceConfig, FootprintConfig
+from app.homing import GoalHoming, HomingConfig, relative_goal_pose
+from app.matching import FeatureMatcher
+from app.odometry import OdomPose, WheelOdometry, wrap
+from app.openings import Opening, OpeningConfig, OpeningMemory, _through, find_openings
+from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase
+from hal.diffdrive import DiffDrive
+from hal.types import DrivePowerState, DriveStatus, Twist, WheelState
+
+FP = FootprintConfig()
+# Two rooms side by side, 0..6 and 6.1..12 m, joined by a 1.2 m doorway at y 2.0..3.2.
+WALLS = [
+    (-0.1, -0.1, 12.1, 0.0), (-0.1, 5.0, 12.1, 5.1), (-0.1, 0.0, 0.0, 5.0), (12.0, 0.0, 12.1, 5.0),
+    (6.0, 0.0, 6.1, 2.0), (6.0, 3.2, 6.1, 5.0),
+]
+DOOR = (6.05, 2.6)
+
+
+def step(pose: OdomPose, twist: Twist, dt: float = 0.1) -> OdomPose:
+    yaw = pose.yaw + twist.angular * dt
+    ds = twist.linear * dt
+    return OdomPose(pose.x + ds * math.cos(yaw), pose.y + ds * math.sin(yaw), yaw)
+
+
+# ---------------------------------------------------------------------------------- odometry
+
+
+def wheels(left: float, right: float) -> WheelState:
+    on = DrivePowerState.OPERATION_ENABLED
+    return WheelState(0.0, DriveStatus(1, on, position=left), DriveStatus(2, on, position=right))
+
+
+def test_wheel_odometry_integrates_straight_runs_and_turns() -> None:
+    kin = DiffDrive(wheel_radius=0.1, track_width=0.5, max_wheel_speed=20.0)
+    odo = WheelOdometry(kin)
+    odo.update(wheels(0.0, 0.0))
+    left, right = kin.to_wheels(Twist(1.0, 0.0))  # rad/s for 1 m/s: 1 s of it
+    pose = odo.update(wheels(left, right))
+    assert pose.x == pytest.approx(1.0) and pose.y == pytest.approx(0.0) and pose.yaw == pytest.approx(0.0)
+    wl, wr = kin.to_wheels(Twist(0.0, math.pi / 2))  # a quarter turn in place, in 10 steps
+    for k in range(1, 11):
+        pose = odo.update(wheels(left + wl * k / 10, right + wr * k / 10))
+    assert pose.yaw == pytest.approx(math.pi / 2) and pose.x == pytest.approx(1.0)
+    assert pose.to_odom(*pose.to_robot(3.0, -2.0)) == pytest.approx((3.0, -2.0))
+
+
+# ----------------------------------------------------------------------------------- openings
+
+
+@pytest.mark.parametrize("pose", [(2.0, 2.5, 0.0), (3.0, 1.0, 0.8), (1.0, 4.0, -0.6)])
+def test_the_doorway_is_found_from_anywhere_in_the_room(pose: tuple[float, float, float]) -> None:
+    found = find_openings(ray_cast(pose, WALLS), OdomPose(*pose), FP.scanner_x_m)
+    assert len(found) == 1, found
+    o = found[0]
+    assert math.hypot(o.x - DOOR[0], o.y - DOOR[1]) < 0.15
+    assert o.width == pytest.approx(1.2, abs=0.15)
+    assert o.nx == pytest.approx(1.0, abs=0.05)  # pointing out of the room, through the door
+
+
+def test_no_opening_in_a_closed_room_or_a_gap_too_narrow_for_the_robot() -> None:
+    closed = [*WALLS[:4], (6.0, 0.0, 6.1, 5.0)]
+    assert find_openings(ray_cast((2.0, 2.5, 0.0), closed), OdomPose(2.0, 2.5, 0.0), FP.scanner_x_m) == []
+    narrow = [*WALLS[:4], (6.0, 0.0, 6.1, 2.3), (6.0, 2.8, 6.1, 5.0)]  # 0.5 m
+    assert find_openings(ray_cast((2.0, 2.5, 0.0), narrow), OdomPose(2.0, 2.5, 0.0), FP.scanner_x_m) == []
+
+
+def test_memory_merges_drops_openings_seen_through_a_nearer_one_and_orders_by_distance() -> None:
+    mem = OpeningMemory(OpeningConfig(min_sightings=2))
+    here = OdomPose(2.0, 2.5, 0.0)
+    door = Opening(6.05, 2.6, 1.0, 0.0, 1.2, range_m=4.0)
+    beyond = Opening(9.0, 2.7, 1.0, 0.0, 1.5, range_m=7.0)  # a gap in the next room, seen through it
+    side = Opening(3.0, 5.05, 0.0, 1.0, 1.0, range_m=2.6)
+    assert _through(here, beyond, door) and not _through(here, door, beyond)
+    mem.add([door, beyond], here)
+    mem.add([Opening(6.1, 2.55, 1.0, 0.05, 1.25, range_m=3.0), side], here)
+    mem.add([side], here)
+    assert [round(o.x, 1) for o in mem.candidates(here)] == [3.0, 6.1]  # nearest approach point first
+    assert all(o.x < 8 for o in mem.openings)  # the one beyond the doorway is gone
+    mem.reject_near(3.0, 5.0, 0.5)
+    assert [round(o.x, 1) for o in mem.candidates(here)] == [6.1]
+
+
+# --------------------------------------------------------------------------- exit search, pass
+
+
+def test_exit_search_goes_faces_looks_and_crosses_off_each_candidate() -> None:
+    mem = OpeningMemory(OpeningConfig(min_sightings=1))
+    mem.add([Opening(6.05, 2.6, 1.0, 0.0, 1.2), Opening(3.0, 5.05, 0.0, 1.0, 1.0)])
+    search, cfg = ExitSearch(SeekConfig()), SeekConfig()
+    pose, t, phases = OdomPose(1.0, 1.0, 0.0), 0.0, []
+    while t < 120.0:
+        cmd = search.update(t, pose, mem)
+        if cmd is None:
+            break
+        phases.append((cmd.opening.id, cmd.phase))
+        pose = step(pose, cmd.twist)
+        t += 0.1
+    assert cmd is None and len(search.visited) == 2  # both looked at, then nothing left
+    order = list(dict.fromkeys(phases))
+    first = order[0][0]
+    assert order[:3] == [(first, SeekPhase.GO), (first, SeekPhase.FACE), (first, SeekPhase.LOOK)]
+    # it stood at the last one's approach point, facing through it
+    o = mem.get(search.visited[-1])
+    assert o is not None
+    ax, ay = o.approach_point(mem.cfg.approach_m)
+    assert math.hypot(pose.x - ax, pose.y - ay) <= cfg.arrive_m + 0.05
+    assert abs(wrap(o.facing_yaw - pose.yaw)) <= cfg.face_tol_rad + 0.05
+
+
+def test_door_pass_lines_up_on_the_axis_before_entering_and_ends_beyond_the_door() -> None:
+    o = Opening(6.05, 2.6, 1.0, 0.0, 1.2)
+    door_pass = DoorPass(o, 1.5, SeekConfig())
+    pose, passed, worst = OdomPose(3.0, 4.0, -1.0), False, 0.0
+    for _ in range(1200):
+        twist, passed = door_pass.update(pose)
+        if passed:
+            break
+        pose = step(pose, twist)
+        if 5.6 <= pose.x <= 6.5:  # in the doorway: centred on it
+            worst = max(worst, abs(pose.y - 2.6))
+    assert passed and pose.x >= 6.05 + SeekConfig().passed_m - 0.05
+    assert worst <= 0.1
+
+
+# ---------------------------------------------------------------------------------- field guard
+
+
+def test_field_guard_will_not_turn_the_protective_field_onto_a_pillar_beside_the_robot() -> None:
+    pillar = [(0.55, 0.45, 0.75, 0.65)]  # front-left, outside the field, inside its sweep
+    scan = ray_cast((0.0, 0.0, 0.0), pillar)
+    cfg = AvoidanceConfig()
+    assert field_guard(scan, Twist(0.0, 0.6), cfg, FP) == Twist(0.0, 0.0)  # toward it: no
+    assert field_guard(scan, Twist(0.0, -0.6), cfg, FP) == Twist(0.0, -0.6)  # away from it
+    assert field_guard(scan, Twist(0.2, 0.0), cfg, FP) == Twist(0.2, 0.0)  # straight past it
+    assert field_guard(ray_cast((0.0, 0.0, 0.0), []), Twist(0.0, 0.6), cfg, FP) == Twist(0.0, 0.6)
+
+
+# -------------------------------------------------------------------------------------- homing
+
+
+def test_goal_homing_finds_where_the_goal_picture_was_taken_from_depth() -> None:
+    from hal.sim.geometry import Pose2D
+    from hal.sim.simulator import Simulator
+
+    goal = Pose2D(12.5, 9.5, math.pi / 2)  # packing, looking at the north wall
+    matcher, cfg = FeatureMatcher(), HomingConfig()
+    with Simulator("warehouse-4") as sim:
+        g = matcher.describe(sim.render_at(goal).color)
+        for q in (Pose2D(12.2, 8.4, 1.75), Pose2D(12.9, 8.6, 1.3)):
+            frame = sim.render_at(q, depth=True)
+            assert frame.depth is not None
+            qp, gp = matcher.ratio_pairs(matcher.describe(frame.color), g)
+            intr = frame.intrinsics
+            rel = relative_goal_pose(qp, gp, frame.depth, intr, intr, matcher.size, cfg)
+            assert rel is not None
+            x, y = OdomPose(q.x, q.y, q.yaw).to_odom(rel[0], rel[1])
+            assert math.hypot(x - goal.x, y - goal.y) < 0.2
+            assert abs(wrap(q.yaw + rel[2] - goal.yaw)) < math.radians(5)
+
+
+def test_fused_goal_estimate_ignores_outliers_and_needs_agreement() -> None:
+    homing = GoalHoming(HomingConfig(min_agreeing=3))
+    here = OdomPose()
+    homing.add(0.0, here, (2.0, 0.0, 0.0, 40))
+    homing.add(0.1, here, (-1.5, 3.0, 1.0, 40))  # a wrong solve
+    assert homing.fused(0.1) is None  # nothing agrees yet
+    homing.add(0.2, here, (2.1, 0.1, 0.02, 40))
+    homing.add(0.3, here, (1.95, -0.05, -0.01, 40))
+    est = homing.fused(0.3)
+    assert est is not None and est.x == pytest.approx(2.0, abs=0.1) and est.y == pytest.approx(0.0, abs=0.1)
+    assert homing.fused(100.0) is None  # odometry drifts: old estimates expire
