@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_diag, quiet_logs=True)
 
     b = with_config(sub.add_parser("bench", help="benchmarks (medians and p95 in this process)"))
-    b.add_argument("target", choices=["hal", "sim", "perception", "safety"])
+    b.add_argument("target", choices=["hal", "sim", "perception", "safety", "control"])
     b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
     b.set_defaults(func=_cmd_bench, quiet_logs=True)
 

@@ -349,16 +349,22 @@ class ControlLoop:
             frame = None
             stale.append("camera")
         self._frame = frame
+        t1 = time.perf_counter()
+        timings["camera"] = (t1 - t0) * 1e3  # waiting for (or, simulated, rendering) the frame
         if frame is not None:
             estimate = self.perception.step(frame)
-            t1 = time.perf_counter()
-            timings["perception"] = (t1 - t0) * 1e3
+            t1b = time.perf_counter()
+            timings["perception"] = (t1b - t1) * 1e3
             query = self.matcher.describe(frame.color)
-            timings["features"] = (time.perf_counter() - t1) * 1e3
+            timings["features"] = (time.perf_counter() - t1b) * 1e3
+        t_drive = time.perf_counter()
         safety = self.drive.poll(now) if self.lockstep else self.drive.status(now)
         wheels = self.drive.update(now)
         pose = self.odometry.update(wheels)
+        timings["drive_in"] = (time.perf_counter() - t_drive) * 1e3
+        t_open = time.perf_counter()
         self._observe_openings(pose)
+        timings["openings"] = (time.perf_counter() - t_open) * 1e3
         target = self._command.target if self._command is not None else None
         report: TargetReport | None = None
         match: MatchResult | None = None
@@ -380,12 +386,19 @@ class ControlLoop:
             resume=bool(self._pending.pop("resume", False)),
             cancel=bool(self._pending.pop("cancel", False)),
         )
+        t3 = time.perf_counter()
         cmd = self.navigator.tick(obs, now)
         self._command = cmd
+        t4 = time.perf_counter()
+        timings["navigator"] = (t4 - t3) * 1e3
         twist = self._twist_for(cmd, match, extras)
+        t5 = time.perf_counter()
+        timings["policy+avoidance"] = (t5 - t4) * 1e3
         self.drive.command(*self.kin.to_wheels(twist))
         self._twist = twist
-        timings["total"] = (time.perf_counter() - t0) * 1e3
+        t6 = time.perf_counter()
+        timings["drive_out"] = (t6 - t5) * 1e3  # through the interlock onto the bus
+        timings["total"] = (t6 - t0) * 1e3
         st = cmd.status
         return CycleReport(
             now,

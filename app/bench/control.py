@@ -1,0 +1,58 @@
+"""`roomnav bench control`: one control tick, frame in -> wheel command out, stage by stage.
+
+The demo mission (shipped warehouse-4 map, dock -> a picture of the packing room) runs in
+lock-step through the real drivers for ``sim_s`` simulated seconds; every tick's stages are timed
+with ``time.perf_counter`` in this process: the camera read (in the simulator: the render),
+RoomNet (backbone + head + graph constraint, onnxruntime with one thread), ORB on the frame, the
+drive feedback in (interlock poll, CiA-402 client update, odometry), doorway candidates from the
+scan, matching against the target + the policy's rules and goal homing, the navigator, the
+twist (avoidance's dynamic window, the field guard) and the command out through the interlock.
+The baseline is the control period: the ratio says how much of the 100 ms budget a tick uses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.bench import BenchRow, render
+from app.config import Config
+
+STAGES = (
+    "camera", "perception", "features", "drive_in", "openings", "matching", "navigator",
+    "policy+avoidance", "drive_out", "total",
+)
+
+
+def main(cfg: Config, quick: bool = False) -> str:
+    from app.demo import DEMO_START, DEMO_WORLD, demo_config, demo_goal, demo_map_dir
+    from app.mission import CycleReport, run_sim_mission
+
+    map_dir = demo_map_dir()
+    site = demo_config(map_dir)
+    goal_pose, image = demo_goal(map_dir, site, None)
+    samples: dict[str, list[float]] = {s: [] for s in STAGES}
+    states: dict[str, int] = {}
+
+    def cycle(r: CycleReport) -> None:
+        for s in STAGES:
+            samples[s].append(r.timings_ms.get(s, 0.0))
+        states[r.state] = states.get(r.state, 0) + 1
+
+    sim_s = 30.0 if quick else 150.0
+    run_sim_mission(site, map_dir, world=DEMO_WORLD, variant=None, start=DEMO_START, goal_image=image,
+                    goal_pose=(goal_pose.x, goal_pose.y), max_time_s=sim_s, on_cycle=cycle)
+    rows = []
+    budget = 100.0
+    for s in STAGES:
+        a = np.asarray(samples[s][5:])  # the first ticks load the sessions' caches
+        if a.size == 0:
+            continue
+        med, p95 = float(np.median(a)), float(np.percentile(a, 95))
+        note = f"{100 * med / budget:.1f} % of the 100 ms control period" if s == "total" else ""
+        rows.append(BenchRow(s, med, p95, "ms", note))
+    ticks = sum(states.values())
+    title = (
+        f"roomnav bench control: {ticks} ticks of the demo mission ({sim_s:.0f} s simulated, lock-step; "
+        f"states: {', '.join(f'{k} {v}' for k, v in states.items())})"
+    )
+    return render(title, rows)
