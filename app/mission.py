@@ -318,10 +318,12 @@ class ControlLoop:
         else:
             reached = paper_reached
         if target.kind == "goal":
-            if self._frame is not None and self._frame.depth is not None:
-                reached = self._streak(self._at_goal(now, match))
-            else:  # a camera without depth: the image-only rule (score, scale ratio, bearing)
-                reached = self.goal_rule.update(now, match).at_goal
+            # The image-only rule (score, scale ratio, bearing) holds on its own: a view that close to
+            # the picture is taken from close to where it was. Homing gets the robot there, and
+            # stops it where the view is poorer (depth at hand).
+            image_rule = self.goal_rule.update(now, match).at_goal
+            homed = self._frame is not None and self._frame.depth is not None and self._at_goal(now, match)
+            reached = self._streak(homed) or image_rule
         report = TargetReport(
             target.id,
             match.m_s,
