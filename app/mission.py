@@ -79,6 +79,7 @@ class CycleReport:
     safety: str
     timings_ms: dict[str, float]
     activity: str = ""  # what the local policy is doing: tracking, exit search, homing, search turn
+    target: str = ""  # what it looks for: "transit dock->storage" or "goal img-0015 in packing"
 
 
 class ControlLoop:
@@ -134,6 +135,7 @@ class ControlLoop:
         self._command: NavCommand | None = None
         self._twist = Twist()
         self._goal_features: ImageFeatures | None = None
+        self._pending_features: ImageFeatures | None = None
         self._last_bearing: float | None = None
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
@@ -145,8 +147,10 @@ class ControlLoop:
     # ------------------------------------------------------------------------- requests
 
     def request_goal(self, goal: Goal) -> None:
+        """Taken at the next tick; the goal picture's features replace the current goal's only
+        once the navigator has adopted the goal (a refused goal changes nothing)."""
         self._pending["goal"] = goal
-        self._goal_features = self.matcher.describe(goal.image) if goal.image is not None else None
+        self._pending_features = self.matcher.describe(goal.image) if goal.image is not None else None
 
     def request(self, what: str) -> None:
         """``stop``, ``resume`` or ``cancel``, taken at the next tick."""
@@ -390,6 +394,8 @@ class ControlLoop:
         )
         t3 = time.perf_counter()
         cmd = self.navigator.tick(obs, now)
+        if obs.goal is not None and self.navigator.goal is obs.goal:
+            self._goal_features = self._pending_features
         self._command = cmd
         t4 = time.perf_counter()
         timings["navigator"] = (t4 - t3) * 1e3
@@ -412,6 +418,7 @@ class ControlLoop:
             safety.state.value,
             timings,
             self._activity(),
+            _describe(cmd.target),
         )
 
     def _activity(self) -> str:
@@ -512,6 +519,14 @@ class ControlLoop:
                 turn = Twist(0.0, -turn.angular)  # the other way round is free
             return turn
         return twist
+
+
+def _describe(target: Target | None) -> str:
+    if target is None:
+        return ""
+    if target.kind == "goal":
+        return f"goal {target.images[0] if target.images else ''} in {target.room}"
+    return f"transit {target.edge}" if target.edge is not None else f"transit from {target.room}"
 
 
 # ------------------------------------------------------------------------------ sim mission

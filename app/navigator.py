@@ -501,6 +501,11 @@ class Navigator:
             self._notify(f"{', '.join(dropped)} request dropped: {self._firing} came in the same cycle")
         self._pending.clear()
 
+    @property
+    def goal(self) -> Goal | None:
+        """The goal being pursued (None when idle or cancelled)."""
+        return self._goal
+
     def _adopt_goal(self) -> None:
         self._goal = self._obs.goal
         self._lost_count = 0
