@@ -1,6 +1,7 @@
 """A whole mission in the real-time simulator, driven only through the control socket: `roomnav
-run` with the sim backends, the demo's start (the dock) and goal (the packing room's exemplar
-picture, sent by `roomnav goal PICTURE`), watched through the notify socket's STATUS= lines."""
+run` with the sim backends, the demo's start (the dock) and goal (the demo's picture of the
+packing room, sent by `roomnav goal PICTURE`), watched through the notify socket's STATUS= lines.
+The configuration is the demo map's site tuning (its roomnav.toml) with the service's sections."""
 
 from __future__ import annotations
 
@@ -9,30 +10,30 @@ import os
 import signal
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
-from _service_sim import REPO, START_TIMEOUT_S, NotifyListener, sim_toml
+from _service_sim import REPO, START_TIMEOUT_S, NotifyListener, sim_table
+from PIL import Image
 
-from app.demo import demo_map_dir, goal_image_for
+from app.config import load_config
+from app.demo import demo_goal, demo_map_dir
 
 MISSION_TIMEOUT_S = 600.0  # real time; the lock-step demo mission needs a few simulated minutes
 
 
 @pytest.mark.slow
-@pytest.mark.skip(
-    reason="two things stop it today: (1) the goal-view stop (final goal rule m_s >= 0.3 at the goal "
-    "picture's "
-    "scale and bearing, app/mission.py and app/policy.py) that the lead is still fixing; (2) on the shared "
-    "2-core development machine real-time control cycles reach 250-480 ms during seek_transit (camera render "
-    "+ RoomNet under load), past the emulated drives' 0.35 s RPDO deadline: EMCY 0x8250, fault, and the "
-    "re-activation starts a new simulated world at the dock. Measured 2026-12 in one 7-minute run."
-)
 def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
     listener = NotifyListener(tmp_path / "notify.sock")
     sock = tmp_path / "control.sock"
     config = tmp_path / "sim.toml"
-    config.write_text(sim_toml(sock))
+    table = sim_table(sock)
+    site = tomllib.loads((demo_map_dir() / "roomnav.toml").read_text())
+    table["policy"] = site["policy"]
+    table["navigator"] = site["navigator"]
+    table["camera"]["depth"] = True  # goal homing solves the goal pose from depth
+    config.write_text(_toml(table))
     env = {**os.environ, "NOTIFY_SOCKET": str(listener.path), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     log_path = tmp_path / "service.log"
     log = log_path.open("wb")
@@ -45,7 +46,9 @@ def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
     )
     try:
         assert listener.wait_for(lambda m: m.get("READY") == "1", START_TIMEOUT_S, since=0) is not None
-        picture = demo_map_dir() / "images" / f"{goal_image_for(demo_map_dir(), 'packing')}.png"
+        _, image = demo_goal(demo_map_dir(), load_config(demo_map_dir() / "roomnav.toml"), None)
+        picture = tmp_path / "goal.png"
+        Image.fromarray(image).save(picture)
         cli = [sys.executable, "-m", "app.cli"]
         goal = subprocess.run(
             [*cli, "goal", str(picture), "--socket", str(sock)],
@@ -79,3 +82,11 @@ def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
             proc.wait(timeout=10)
         log.close()
         listener.close()
+
+
+def _toml(table: dict[str, dict[str, object]]) -> str:
+    lines = []
+    for section, keys in table.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in keys.items()]
+    return "\n".join(lines) + "\n"
