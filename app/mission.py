@@ -32,7 +32,7 @@ from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
 from app.navigator import Mode, NavCommand, Navigator, Observation, Target, TargetReport
 from app.odometry import OdomPose, WheelOdometry, wrap
-from app.openings import OpeningMemory, find_openings
+from app.openings import Opening, OpeningMemory, find_openings, through
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.safety import SafetyInterlock, SafetyState
@@ -203,6 +203,9 @@ class ControlLoop:
             if d < 1.0:
                 continue
             x, y = pose.to_odom(d * math.cos(h), d * math.sin(h))
+            probe = Opening(x, y, 0.0, 0.0, 0.0)
+            if any(through(pose, probe, o) for o in self.openings.openings):
+                continue  # out through a doorway (the one it came by, too): not this room
             score = min(math.hypot(x - lx, y - ly) for lx, ly in self._looked)
             if score > best_score:
                 best, best_score = (x, y), score
@@ -311,6 +314,8 @@ class ControlLoop:
             log.info("door_pass_abandoned", opening=self._passing.opening.id)
             self.openings.reject(self._passing.opening.id)
             self._passing = None
+            self.tracker.reset()  # its "reached" came from the score dips at this doorway
+            paper_reached = False
         if arrived:
             reached = True  # RoomNet has the robot in the room this edge leads to, steadily
         elif self._passing is not None:
@@ -446,7 +451,11 @@ class ControlLoop:
         if scan is None:
             return desired
         twist = desired
-        if desired.linear > 0:
+        # Entering a doorway lined up on its axis, the dynamic window would rather stand (every
+        # rollout passes the jambs closer than clearance_good_m); the field guard and the interlock
+        # still stand between the command and the wheels.
+        in_doorway = self._passing is not None and self._passing.entering
+        if desired.linear > 0 and not in_doorway:
             result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
             twist, self._open_heading = result.twist, result.heading_rad
         twist = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)

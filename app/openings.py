@@ -22,7 +22,7 @@ import numpy.typing as npt
 from app.odometry import OdomPose
 from hal.types import Scan
 
-__all__ = ["Opening", "OpeningConfig", "OpeningMemory", "find_openings"]
+__all__ = ["Opening", "OpeningConfig", "OpeningMemory", "find_openings", "through"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,9 +163,9 @@ class OpeningMemory:
         one belongs to the next room and is dropped, now or when the nearer one turns up."""
         if pose is not None:
             known = [k for k in self.openings if k.sightings >= self.cfg.min_sightings] + found
-            found = [o for o in found if not any(_through(pose, o, k) for k in known if k is not o)]
+            found = [o for o in found if not any(through(pose, o, k) for k in known if k is not o)]
             self.openings = [
-                m for m in self.openings if not any(_through(pose, m, k) for k in found if k is not m)
+                m for m in self.openings if not any(through(pose, m, k) for k in found if k is not m)
             ]
         for o in found:
             k = self._nearest(o.x, o.y)
@@ -222,7 +222,7 @@ class OpeningMemory:
         return best
 
 
-def _through(pose: OdomPose, o: Opening, k: Opening) -> bool:
+def through(pose: OdomPose, o: Opening, k: Opening) -> bool:
     """True when the line of sight from ``pose`` to ``o``'s centre passes through opening ``k``
     (nearer than ``o``): ``o`` was seen through ``k``."""
     dx, dy = o.x - pose.x, o.y - pose.y

@@ -46,7 +46,7 @@ class SeekConfig:
     go_timeout_s: float = 30.0  # an approach point not reached in this long is crossed off
     pass_speed_m_s: float = 0.3  # speed along the doorway's axis while passing through it
     carrot_m: float = 1.2  # passing: steer for the point this far ahead on the doorway's axis
-    line_up_m: float = 0.08  # enter a doorway only this close to its axis ...
+    line_up_m: float = 0.1  # enter a doorway only this close to its axis ...
     line_up_rad: float = 0.06  # ... and heading along it within this
     passed_m: float = 1.0  # passed when this far beyond the doorway (the next room)
     bearing_tol_deg: float = 12.0  # an opening is the identified transit's when the view's bearing
@@ -185,7 +185,9 @@ class DoorPass:
         heading_err = wrap(o.facing_yaw - pose.yaw)
         if not self.entering:
             if abs(lateral) > cfg.line_up_m:
-                depth = min(along, -0.9 * self.approach_m)  # a point on the axis, not too close
+                # pursue a point on the axis a little ahead (the offset closes as the robot goes);
+                # too close to the doorway for that: back to the approach point first
+                depth = along + 0.6 if along + 0.6 <= -1.0 else -self.approach_m
                 return drive_to(pose, o.x + depth * o.nx, o.y + depth * o.ny, cfg, speed=0.2), False
             if abs(heading_err) > cfg.line_up_rad:
                 return turn_to(pose, o.facing_yaw, cfg), False

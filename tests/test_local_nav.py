@@ -16,7 +16,7 @@ from app.config import AvoidanceConfig, FootprintConfig
 from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.matching import FeatureMatcher
 from app.odometry import OdomPose, WheelOdometry, wrap
-from app.openings import Opening, OpeningConfig, OpeningMemory, _through, find_openings
+from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, through
 from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase
 from hal.diffdrive import DiffDrive
 from hal.types import DrivePowerState, DriveStatus, Twist, WheelState
@@ -78,13 +78,13 @@ def test_no_opening_in_a_closed_room_or_a_gap_too_narrow_for_the_robot() -> None
     assert find_openings(ray_cast((2.0, 2.5, 0.0), narrow), OdomPose(2.0, 2.5, 0.0), FP.scanner_x_m) == []
 
 
-def test_memory_merges_drops_openings_seen_through_a_nearer_one_and_orders_by_distance() -> None:
+def test_memory_merges_drops_openings_seenthrough_a_nearer_one_and_orders_by_distance() -> None:
     mem = OpeningMemory(OpeningConfig(min_sightings=2))
     here = OdomPose(2.0, 2.5, 0.0)
     door = Opening(6.05, 2.6, 1.0, 0.0, 1.2, range_m=4.0)
     beyond = Opening(9.0, 2.7, 1.0, 0.0, 1.5, range_m=7.0)  # a gap in the next room, seen through it
     side = Opening(3.0, 5.05, 0.0, 1.0, 1.0, range_m=2.6)
-    assert _through(here, beyond, door) and not _through(here, door, beyond)
+    assert through(here, beyond, door) and not through(here, door, beyond)
     mem.add([door, beyond], here)
     mem.add([Opening(6.1, 2.55, 1.0, 0.05, 1.25, range_m=3.0), side], here)
     mem.add([side], here)
