@@ -7,8 +7,10 @@
 # The map's site tuning (app/demo_maps/WORLD/roomnav.toml) is not built here: it is kept.
 # Measured on the 2-core development machine (shared with other work):
 #   warehouse-4: recordings ~3 min, map 15 s, training ~15 min.
-#   warehouse-8: 10 drives ~14 min (two at a time), map 70 s, training TRAIN_MIN min,
-#                export + eval EVAL_MIN min: REBUILD_MIN min in all.
+#   warehouse-8 (ten drives of 540-630 s): recordings 14 min (two at a time), map 70 s, training
+#                91 min (backbone ~40, heads ~50; CPU 92 min), export + evaluation 1 min:
+#                about 106 min in all: the sum of these steps, each measured with the same commands
+#                while two other jobs ran on the machine (nice 10), not one end-to-end run of this script.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 world=warehouse-4
