@@ -98,8 +98,11 @@ def plan_episodes(world: str, variants: list[str], episodes: int, seed: int) -> 
     """Start poses and goal views for every variant; the same (start, goal) pairs in each variant,
     so that the variants differ only in the scene."""
     from hal.sim.simulator import Simulator
+    from hal.sim.world import load_world
 
     out: list[Episode] = []
+    # a start pose must be free in every scene variant (boxes stand elsewhere in "obstacles")
+    scenes = [load_world(world).with_variant(v) for v in variants if v != "base"]
     with Simulator(world) as sim:
         rooms = [r.name for r in sim.world.rooms]
         rng = np.random.default_rng(seed)
@@ -110,8 +113,16 @@ def plan_episodes(world: str, variants: list[str], episodes: int, seed: int) -> 
             x, y = sim.world.probe_point(start_room, 0.7)
             jitter = rng.uniform(-1.0, 1.0, size=2)
             sx, sy = x + jitter[0], y + jitter[1]
-            if not sim.world.is_free(sx, sy, 0.6) or sim.world.room_at(sx, sy) != start_room:
+
+            def free(px: float, py: float) -> bool:
+                return all(w.is_free(px, py, 0.6) for w in (sim.world, *scenes))
+
+            if not free(sx, sy) or sim.world.room_at(sx, sy) != start_room:
                 sx, sy = x, y
+            for _ in range(50):  # the room's probe point itself may be taken by a variant's box
+                if free(sx, sy):
+                    break
+                sx, sy = x + rng.uniform(-2.0, 2.0), y + rng.uniform(-2.0, 2.0)
             yaw = float(rng.uniform(-math.pi, math.pi))
             pairs.append((k, int(rng.integers(1 << 30)), start_room, goal_room, (sx, sy, yaw)))
     for variant in variants:
