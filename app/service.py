@@ -71,24 +71,6 @@ def resolve_map_dir(value: str) -> Path:
     return Path(value)
 
 
-class WheelOdometry:
-    """Heading from the drives' wheel speeds (unwrapped): init_rotate counts how far it turned."""
-
-    def __init__(self, drive: SafetyInterlock, kinematics: DiffDrive) -> None:
-        self._drive = drive
-        self._kin = kinematics
-        self._t: float | None = None
-        self.yaw = 0.0
-
-    def __call__(self) -> float:
-        wheels = self._drive.state()
-        if self._t is not None and wheels.timestamp > self._t:
-            twist = self._kin.to_twist(wheels.left.velocity, wheels.right.velocity)
-            self.yaw += twist.angular * (wheels.timestamp - self._t)
-        self._t = wheels.timestamp
-        return self.yaw
-
-
 @dataclass
 class Hardware:
     """What activation opened; ``close`` stops the drives first, then closes everything."""
@@ -342,8 +324,7 @@ class Service:
                 hw.lidar,
                 hw.interlock,
                 hw.kinematics,
-                lockstep=False,
-                yaw=WheelOdometry(hw.interlock, hw.kinematics),
+                lockstep=False,  # heading: the loop's own wheel odometry (app.odometry)
             )
             if previous is not None:  # the mission goes on after a recovery (from init_rotate)
                 self.loop.request_goal(previous)
@@ -591,7 +572,6 @@ __all__ = [
     "Hardware",
     "Service",
     "ServiceError",
-    "WheelOdometry",
     "open_hardware",
     "resolve_map_dir",
     "run_service",
