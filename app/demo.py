@@ -98,26 +98,9 @@ def demo_config(map_dir: Path) -> Config:
 def demo_goal(map_dir: Path, cfg: Config, variant: str | None) -> tuple[Any, np.ndarray]:
     """The demo's goal picture: a view of the packing room, confirmed by the map (seeded: the same
     picture every run). Returns (the pose it was taken at, the RGB image)."""
-    from app.goal import GoalError, resolve_goal
-    from app.matching import FeatureMatcher
-    from app.perception import Perception
-    from app.sim_goals import pick_goal_view
-    from app.topomap import load_map
-    from hal.sim.simulator import Simulator
+    from app.sim_goals import confirmed_goal_view
 
-    topomap = load_map(map_dir)
-    perception = Perception.load(map_dir, threads=1)
-    matcher = FeatureMatcher(cfg.matching)
-
-    def confirmed(image: np.ndarray) -> bool:
-        try:
-            goal = resolve_goal(image, topomap, perception, matcher, m_s_min=cfg.navigator.goal_m_s_min)
-        except GoalError:
-            return False
-        return goal.room == DEMO_GOAL_ROOM
-
-    with Simulator(DEMO_WORLD, variant=variant) as sim:
-        view = pick_goal_view(sim, DEMO_GOAL_ROOM, np.random.default_rng(DEMO_GOAL_SEED), accept=confirmed)
+    view = confirmed_goal_view(DEMO_WORLD, variant, DEMO_GOAL_ROOM, DEMO_GOAL_SEED, map_dir, cfg)
     return view.pose, view.image
 
 

@@ -134,27 +134,10 @@ def plan_episodes(world: str, variants: list[str], episodes: int, seed: int) -> 
 
 def _goal_view(ep: Episode, map_dir: Path, cfg: Any) -> tuple[Any, np.ndarray]:
     """The goal picture for ``ep``: in its scene variant, confirmed by the map in the right room."""
-    from app.goal import GoalError, resolve_goal
-    from app.matching import FeatureMatcher
-    from app.perception import Perception
-    from app.sim_goals import pick_goal_view
-    from app.topomap import load_map
-    from hal.sim.simulator import Simulator
-
-    topomap = load_map(map_dir)
-    perception = Perception.load(map_dir, threads=1)
-    matcher = FeatureMatcher(cfg.matching)
-
-    def confirmed(image: np.ndarray) -> bool:
-        try:
-            goal = resolve_goal(image, topomap, perception, matcher, m_s_min=cfg.navigator.goal_m_s_min)
-            return goal.room == ep.goal_room
-        except GoalError:
-            return False
+    from app.sim_goals import confirmed_goal_view
 
     variant = None if ep.variant == "base" else ep.variant
-    with Simulator(ep.world, variant=variant) as sim:
-        view = pick_goal_view(sim, ep.goal_room, np.random.default_rng(ep.seed), accept=confirmed)
+    view = confirmed_goal_view(ep.world, variant, ep.goal_room, ep.seed, map_dir, cfg)
     return view.pose, view.image
 
 

@@ -12,14 +12,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from app.config import Config
 from app.matching import FeatureMatcher
 from hal.sim.geometry import Pose2D
 from hal.sim.simulator import Simulator
 
-__all__ = ["GoalView", "pick_goal_view", "render_goal"]
+__all__ = ["GoalView", "confirmed_goal_view", "pick_goal_view", "render_goal"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,3 +75,27 @@ def pick_goal_view(
         if n >= min_keypoints and (accept is None or accept(image)):
             return GoalView(room, pose, image, n)
     raise RuntimeError(f"no recognisable goal view found in {room} after {tries} tries")
+
+
+def confirmed_goal_view(
+    world: str, variant: str | None, room: str, seed: int, map_dir: Path, cfg: Config
+) -> GoalView:
+    """A goal view of ``room`` (seeded) that the map in ``map_dir`` resolves to ``room``: RoomNet
+    and matching, as a goal picture given to the robot is resolved (``app.goal.resolve_goal``)."""
+    from app.goal import GoalError, resolve_goal
+    from app.perception import Perception
+    from app.topomap import load_map
+
+    topomap = load_map(map_dir)
+    perception = Perception.load(map_dir, threads=1)
+    matcher = FeatureMatcher(cfg.matching)
+
+    def confirmed(image: np.ndarray) -> bool:
+        try:
+            goal = resolve_goal(image, topomap, perception, matcher, m_s_min=cfg.navigator.goal_m_s_min)
+        except GoalError:
+            return False
+        return goal.room == room
+
+    with Simulator(world, variant=variant) as sim:
+        return pick_goal_view(sim, room, np.random.default_rng(seed), accept=confirmed)
