@@ -27,7 +27,7 @@ import numpy.typing as npt
 from app.avoidance import avoid, corridor_free, field_guard, scan_points
 from app.config import Config
 from app.goal import Goal
-from app.homing import GoalHoming, HomingConfig, relative_goal_pose
+from app.homing import GoalEstimate, GoalHoming, HomingConfig, relative_goal_pose
 from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
 from app.navigator import Mode, NavCommand, Navigator, Observation, Target, TargetReport
@@ -143,6 +143,7 @@ class ControlLoop:
         self._goal_streak = 0
         self._now = 0.0
         self._open_heading = 0.0  # avoidance's last open heading (rad, left positive)
+        self._goal_est: GoalEstimate | None = None  # homing's fused estimate, this tick
 
     # ------------------------------------------------------------------------- requests
 
@@ -233,6 +234,10 @@ class ControlLoop:
         self._in_next = self._in_next + 1 if steady else 0
         return self._in_next >= ARRIVED_CYCLES
 
+    def _drop_goal_estimate(self) -> None:
+        self.homing.reset()
+        self._goal_est = None
+
     def _observe_openings(self, pose: OdomPose) -> None:
         scan = self.lidar.latest()
         if scan is None or scan.scan_number == self._last_scan:
@@ -282,10 +287,10 @@ class ControlLoop:
             self._last_bearing = b
         pose = self.odometry.pose
         self._exit = None
-        homing = False
+        self._goal_est = None
         if target.kind == "goal":
             self._home(now, query)
-            homing = self.homing.fused(now) is not None
+            self._goal_est = self.homing.fused(now)  # once per tick: the twist and status use it
         elif decision.identified or self._passing is not None:
             self.exit_search.reset()
             if self._passing is None and math.isfinite(b):
@@ -295,6 +300,7 @@ class ControlLoop:
                     self._passing_since = now
         else:
             self._exit = self.exit_search.update(now, pose, self.openings)
+        homing = self._goal_est is not None
         if self._vantage is not None:
             vx, vy = self._vantage
             if math.hypot(vx - pose.x, vy - pose.y) < 0.3 or decision.identified or homing:
@@ -429,7 +435,7 @@ class ControlLoop:
     def _activity(self) -> str:
         pose = self.odometry.pose
         if self._target_kind == "goal":
-            goal = self.homing.fused(self._now)
+            goal = self._goal_est
             if goal is not None:
                 return f"homing: goal estimate {math.hypot(goal.x - pose.x, goal.y - pose.y):.2f} m away"
         if self._vantage is not None:
@@ -474,7 +480,7 @@ class ControlLoop:
     def _desired(self, match: MatchResult, decision: Any) -> Twist:
         """The twist the policy wants before avoidance: homing, exit search or the visual twist."""
         pose = self.odometry.pose
-        goal = self.homing.fused(self._now) if self._target_kind == "goal" else None
+        goal = self._goal_est if self._target_kind == "goal" else None
         if goal is not None:
             if math.hypot(goal.x - pose.x, goal.y - pose.y) > GOAL_ARRIVE_M:
                 return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
@@ -484,7 +490,7 @@ class ControlLoop:
                 # at the estimate, facing its way, and the goal view does not confirm it: the
                 # estimate was wrong; forget it and look again
                 log.info("goal_estimate_dropped", x=round(goal.x, 2), y=round(goal.y, 2))
-                self.homing.reset()
+                self._drop_goal_estimate()
             return Twist()
         if self._exit is not None:
             return self._exit.twist
@@ -512,10 +518,10 @@ class ControlLoop:
             self._stuck += 1
         else:
             self._stuck = 0
-        if self._stuck == STUCK_CYCLES and self._target_kind == "goal" and self.homing.fused(self._now):
+        if self._stuck == STUCK_CYCLES and self._target_kind == "goal" and self._goal_est is not None:
             # the estimate is behind an obstacle or outside the room: a wrong estimate
             log.info("goal_estimate_unreachable")
-            self.homing.reset()
+            self._drop_goal_estimate()
         if self._stuck >= STUCK_CYCLES:
             phase = (self._stuck - STUCK_CYCLES) % (BACK_OFF_CYCLES + TURN_CYCLES)
             if phase < BACK_OFF_CYCLES:
