@@ -4,11 +4,14 @@ protocol (a datagram socket read on its own thread)."""
 from __future__ import annotations
 
 import json
+import os
 import socket
+import subprocess
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -35,12 +38,32 @@ def sim_table(sock: Path) -> dict[str, Any]:
     }
 
 
-def sim_toml(sock: Path) -> str:
+def toml_text(table: dict[str, dict[str, Any]]) -> str:
     lines = []
-    for section, keys in sim_table(sock).items():
+    for section, keys in table.items():
         lines.append(f"[{section}]")
         lines += [f"{k} = {json.dumps(v)}" for k, v in keys.items()]
     return "\n".join(lines) + "\n"
+
+
+def sim_toml(sock: Path) -> str:
+    return toml_text(sim_table(sock))
+
+
+def start_service(
+    config: Path, notify: Path, log: BinaryIO
+) -> tuple[subprocess.Popen[bytes], dict[str, str]]:
+    """`roomnav run --config CONFIG` in a subprocess notifying ``notify``, output to ``log`` (a
+    file, not a pipe nobody reads while it runs); returns the process and its environment."""
+    env = {**os.environ, "NOTIFY_SOCKET": str(notify), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "run", "--config", str(config)],
+        cwd=REPO,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    return proc, env
 
 
 class NotifyListener:

@@ -14,7 +14,6 @@ import json
 import os
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -26,7 +25,15 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-from _service_sim import REPO, STALL_S, START_TIMEOUT_S, WATCHDOG_USEC, NotifyListener, sim_table, sim_toml
+from _service_sim import (
+    STALL_S,
+    START_TIMEOUT_S,
+    WATCHDOG_USEC,
+    NotifyListener,
+    sim_table,
+    sim_toml,
+    start_service,
+)
 
 from app.cli import main
 from app.config import config_from_dict
@@ -196,15 +203,8 @@ def test_sigterm_stops_the_drives_and_exits_0_within_2_s(tmp_path: Path) -> None
     listener = NotifyListener(tmp_path / "notify.sock")
     config = tmp_path / "sim.toml"
     config.write_text(sim_toml(tmp_path / "control.sock"))
-    env = {**os.environ, "NOTIFY_SOCKET": str(listener.path), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    log = (tmp_path / "service.log").open("wb")  # a file, not a pipe nobody reads while it runs
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "run", "--config", str(config)],
-        cwd=REPO,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    log = (tmp_path / "service.log").open("wb")
+    proc, _ = start_service(config, listener.path, log)
     try:
         ready = listener.wait_for(lambda m: m.get("READY") == "1", START_TIMEOUT_S, since=0)
         assert ready is not None, proc.poll()

@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from _service_sim import REPO, START_TIMEOUT_S, NotifyListener, sim_table
+from _service_sim import REPO, START_TIMEOUT_S, NotifyListener, sim_table, start_service, toml_text
 from PIL import Image
 
 from app.config import load_config
@@ -39,17 +39,9 @@ def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
     table["policy"] = site["policy"]
     table["navigator"] = site["navigator"]
     table["camera"]["depth"] = True  # goal homing solves the goal pose from depth
-    config.write_text(_toml(table))
-    env = {**os.environ, "NOTIFY_SOCKET": str(listener.path), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    log_path = tmp_path / "service.log"
-    log = log_path.open("wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "run", "--config", str(config)],
-        cwd=REPO,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    config.write_text(toml_text(table))
+    log = (tmp_path / "service.log").open("wb")
+    proc, env = start_service(config, listener.path, log)
     try:
         assert listener.wait_for(lambda m: m.get("READY") == "1", START_TIMEOUT_S, since=0) is not None
         _, image = demo_goal(demo_map_dir(), load_config(demo_map_dir() / "roomnav.toml"), None)
@@ -89,10 +81,3 @@ def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
         log.close()
         listener.close()
 
-
-def _toml(table: dict[str, dict[str, object]]) -> str:
-    lines = []
-    for section, keys in table.items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in keys.items()]
-    return "\n".join(lines) + "\n"
