@@ -99,10 +99,17 @@ class RealTimeClock:
 
     def tick(self) -> float:
         self._steps += 1
-        deadline = self._t0 + self._steps * self._dt
-        late = self._time() - deadline
+        late = -self.until_deadline()
         if late < 0:
             self._sleep(-late)
         elif late > self._dt:
             self.overruns += 1
         return self.now()
+
+    def rebase(self) -> None:
+        """Make the current step due now: time spent before pacing starts is not caught up."""
+        self._t0 = self._time() - self._steps * self._dt
+
+    def until_deadline(self) -> float:
+        """Seconds until the current step's wall-clock deadline (negative when late)."""
+        return self._t0 + self._steps * self._dt - self._time()

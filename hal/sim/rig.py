@@ -42,6 +42,10 @@ from hal.types import DeviceStats, Frame, HalIOError, HalOpenError, Intrinsics
 _channels = itertools.count()
 
 
+def _no_sleep(_seconds: float) -> None:
+    """The real-time rig's clock does not pace: its thread does, outside the lock."""
+
+
 class SimCamera:
     """``hal.types.Camera`` over the simulator: each ``read`` renders the robot's view now."""
 
@@ -104,7 +108,10 @@ class SimRig:
         self.lock = threading.RLock()  # one physics step, one render at a time
         channel = f"roomnav-sim-{os.getpid()}-{next(_channels)}"
         self.drive_cfg = replace(drive_cfg, backend="cia402", interface="virtual", channel=channel)
-        clock = RealTimeClock(dt) if realtime else LockStepClock(dt)
+        # The real-time thread paces itself *outside* the rig lock (see _run): a clock that slept
+        # inside tick() would hold the lock ~19 ms of every 20 ms step, and a camera read waiting
+        # for it lost the race to the stepping thread for 0.35-1 s at a time.
+        clock = RealTimeClock(dt, sleep_fn=_no_sleep) if realtime else LockStepClock(dt)
         params = robot or RobotParams.from_drive_config(self.drive_cfg, seed=seed)
         self.sim = Simulator(world, variant=variant, start=start, robot=params, clock=clock)
         self._closers: list[Any] = [self.sim]
@@ -198,9 +205,15 @@ class SimRig:
         self._thread.start()
 
     def _run(self) -> None:
+        clock = self.sim.clock
+        assert isinstance(clock, RealTimeClock)
+        clock.rebase()  # the seconds spent building the rig are not stepped through in a rush
         try:
             while not self._stop.is_set():
                 self.step()
+                wait = clock.until_deadline()
+                if wait > 0:
+                    self._stop.wait(wait)  # lock released: renders and teleports get their turn
         except BaseException as exc:  # surfaced by check(); the drives then go silent -> fault
             self._error = exc
 
