@@ -18,7 +18,7 @@ import pytest
 
 from hal.cia402 import PROFILES, Cia402DriveBase
 from hal.config import DriveConfig
-from hal.sim.drive_emulator import DriveEmulatorBus, DriveEmulatorPair
+from hal.sim.drive_emulator import DriveEmulatorBus, DriveEmulatorPair, LinkImpairment
 from hal.types import DrivePowerState, HalOpenError
 
 S = DrivePowerState
@@ -252,6 +252,92 @@ def test_rpdo_timeout_without_0x1400_sub5_uses_the_emulator_setting(shared_data:
             assert t - hung_at <= 0.2 + 2.0 / 40.0 + 2 * DT
         finally:
             drive.close()
+
+
+def test_a_persistent_fault_refuses_resets_until_its_cause_is_gone() -> None:
+    pair, cfg = _pair()
+    with pair:
+        drive, t = _moving(pair, cfg)
+        try:
+            pair.left.inject_overcurrent(persistent=True)
+            for k in range(50):
+                if k == 5:  # the client has seen the fault: reset; it keeps sending the edge while in fault
+                    assert "0x2310 over-current" in drive.state().fault
+                    drive.fault_reset()
+                drive.update(t)
+                t += DT
+                pair.step(t, DT)
+            assert pair.left.power_state is S.FAULT and pair.wheel_speeds() == (0.0, 0.0)
+            assert "0x2310 over-current" in drive.state().fault
+            pair.left.clear_fault_cause()
+            for _ in range(5):
+                drive.update(t)
+                t += DT
+                pair.step(t, DT)
+            assert pair.left.power_state is S.SWITCH_ON_DISABLED  # the next reset edge took
+            assert drive.update(t).fault == ""
+        finally:
+            drive.close()
+
+
+def _lossy_run(seed: int) -> tuple[list[int], tuple[int, int]]:
+    """Heartbeats at 10 ms through a link losing half the frames: which ones came, and the counts."""
+    channel = _channel()
+    with DriveEmulatorBus(channel) as emulators, can.Bus(interface="virtual", channel=channel) as raw:
+        emulators.add_drive(1).node.sdo[0x1017].raw = 10
+        frames(raw)
+        emulators.impair(LinkImpairment(drop_rate=0.5), seed=seed)
+        came = []
+        for k in range(1, 201):
+            emulators.step(k * DT, DT)
+            came += [k for m in frames(raw) if m.arbitration_id == 0x701]
+        return came, emulators.link_counts
+
+
+def test_a_lossy_link_drops_frames_both_ways_seeded() -> None:
+    came, (dropped, delayed) = _lossy_run(seed=3)
+    assert 70 <= len(came) <= 130 and dropped == 200 - len(came) and delayed == 0
+    assert _lossy_run(seed=3)[0] == came  # the same seed loses the same frames
+    assert _lossy_run(seed=4)[0] != came
+    # and on the way in: RPDOs lost at the drive (here all of them) trip its RPDO deadline
+    pair, cfg = _pair()
+    with pair:
+        drive, t = _moving(pair, cfg)
+        try:
+            pair.impair(LinkImpairment(drop_rate=1.0))
+            for _ in range(60):
+                drive.update(t)
+                t += DT
+                pair.step(t, DT)
+            assert pair.left.power_state is S.SWITCH_ON_DISABLED and pair.wheel_speeds() == (0.0, 0.0)
+        finally:
+            drive.close()
+
+
+def test_a_late_link_delays_frames_in_order_and_recovers(host: tuple[DriveEmulatorBus, can.BusABC]) -> None:
+    emulators, raw = host
+    drive = emulators.drives[1]
+    drive.node.sdo[0x1017].raw = 10
+    emulators.impair(LinkImpairment(delay_s=0.05, jitter_s=0.03), seed=1)
+    seen: list[tuple[int, float]] = []
+    t = 0.0
+    for _ in range(100):
+        t += DT
+        emulators.step(t, DT)
+        seen += [(bytes(m.data)[0], t) for m in frames(raw) if m.arbitration_id == 0x701]
+    first = seen[0][1]
+    assert 0.05 <= first <= 0.09 + DT  # nothing before the delay
+    assert len(seen) >= 85  # late, not lost
+    # incoming: an NMT stop reaches the drive only after the delay
+    send(raw, 0x000, bytes([0x02, 1]))
+    emulators.step(t + DT, DT)
+    assert drive.nmt_state != 0x04
+    t = run(emulators, t + DT, 0.1)
+    assert drive.nmt_state == 0x04
+    emulators.impair(None)
+    frames(raw)
+    run(emulators, t, 0.1)
+    assert len([m for m in frames(raw) if m.arbitration_id == 0x701]) >= 9  # on time again
 
 
 def _trace(channel_cfg: DriveConfig) -> list[tuple[float, float]]:

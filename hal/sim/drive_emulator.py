@@ -6,7 +6,8 @@ reset node / communication), SDO server (canopen's), RPDOs written into the obje
 driven by the controlword, a velocity ramp limited by 0x6083 / 0x6084 / 0x6085, event-driven
 TPDOs with inhibit time and event timer, a heartbeat producer, EMCY, RPDO time-out supervision
 (no RPDO for a while -> quick stop or fault, as real drives do when the master hangs) and
-injectable faults: over-current, under-voltage, communication loss.
+injectable faults: over-current (optionally with a cause that outlasts fault resets), under-voltage,
+communication loss, and a bad link (``DriveEmulatorBus.impair``: frames lost or late both ways).
 
 Time is the caller's: ``DriveEmulatorBus.step(now, dt)`` reads the frames that arrived, advances
 every drive to ``now`` and sends what is due then (lock-step, deterministic: the MuJoCo simulator
@@ -23,12 +24,14 @@ import contextlib
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any, Self
 
 import can
 import canopen
+import numpy as np
 import structlog
 from canopen import objectdictionary as odt
 from canopen.pdo import PdoMap
@@ -89,6 +92,91 @@ class _EmulatedNode(canopen.LocalNode):
         super().add_write_callback(callback)
 
 
+@dataclass(frozen=True, slots=True)
+class LinkImpairment:
+    """A bad CAN link at the drives (fault injection): frames lost or late, in both directions.
+
+    On a real bus a frame is lost to a receive overrun or to a node gone error-passive or bus-off,
+    and late from bus load and error-frame retransmissions; CAN keeps each node's frames in order,
+    and so does this (a frame never overtakes an earlier one).
+    """
+
+    drop_rate: float = 0.0  # probability that a frame is lost
+    delay_s: float = 0.0  # every frame arrives this much later ...
+    jitter_s: float = 0.0  # ... plus a uniform 0..jitter_s
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.drop_rate <= 1.0:
+            raise ValueError(f"drop_rate must be in [0, 1], not {self.drop_rate}")
+        if not (self.delay_s >= 0.0 and self.jitter_s >= 0.0):
+            raise ValueError(f"delay_s and jitter_s must be >= 0, not {self.delay_s}, {self.jitter_s}")
+
+
+class _Link(canopen.Network):
+    """The emulators' side of the bus: what they send and receive passes an optional impairment.
+
+    Time is the bus's (``now``, set by each step), so lock-step runs stay deterministic; the
+    random draws are seeded by ``impair``.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        super().__init__(bus)
+        self.impairment: LinkImpairment | None = None
+        self.now = 0.0
+        self.dropped = 0
+        self.delayed = 0
+        self._rng = np.random.default_rng(0)
+        self._tx: deque[tuple[float, int, bytes, bool]] = deque()  # due, COB-ID, data, remote
+        self._rx: deque[tuple[float, can.Message]] = deque()
+
+    def impair(self, impairment: LinkImpairment | None, seed: int) -> None:
+        self.impairment = impairment
+        self._rng = np.random.default_rng(seed)
+
+    def _arrival(self, last_due: float | None) -> float | None:
+        """When a frame sent now arrives (None: lost), never before the frame sent before it."""
+        imp = self.impairment
+        due = self.now
+        if imp is not None:
+            if imp.drop_rate > 0 and self._rng.random() < imp.drop_rate:
+                self.dropped += 1
+                return None
+            due += imp.delay_s + (float(self._rng.uniform(0.0, imp.jitter_s)) if imp.jitter_s > 0 else 0.0)
+        if last_due is not None:
+            due = max(due, last_due)
+        if due > self.now + _TIME_EPS:
+            self.delayed += 1
+        return due
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        if self.impairment is None and not self._tx:
+            super().send_message(can_id, data, remote)
+            return
+        due = self._arrival(self._tx[-1][0] if self._tx else None)
+        if due is not None:
+            self._tx.append((due, can_id, bytes(data), remote))
+        self.release()
+
+    def release(self) -> None:
+        """Put the delayed frames that are due now on the bus."""
+        while self._tx and self._tx[0][0] <= self.now + _TIME_EPS:
+            _, can_id, data, remote = self._tx.popleft()
+            super().send_message(can_id, data, remote)
+
+    def arrived(self, msg: can.Message | None) -> list[can.Message]:
+        """The received frames to hand to the drives now: ``msg`` (None: none new) and any due."""
+        if msg is not None:
+            if self.impairment is None and not self._rx:
+                return [msg]
+            due = self._arrival(self._rx[-1][0] if self._rx else None)
+            if due is not None:
+                self._rx.append((due, msg))
+        out = []
+        while self._rx and self._rx[0][0] <= self.now + _TIME_EPS:
+            out.append(self._rx.popleft()[1])
+        return out
+
+
 @dataclass(slots=True)
 class _TpdoState:
     last_tx: float | None = None
@@ -142,6 +230,7 @@ class DriveEmulator:
         self.voltage_ok = True
         self.isolated = False  # communication loss: nothing in, nothing out
         self.error_code = 0
+        self.fault_cause = 0  # EMCY code of a fault whose cause is still there: resets are refused
         self._now: float | None = None
         self._rpdo_count = 0
         self._rpdo_seen = 0
@@ -195,13 +284,24 @@ class DriveEmulator:
 
     # -- fault injection (call from any thread) ------------------------------------------
 
-    def inject_fault(self, code: int) -> None:
-        """A drive fault with EMCY ``code``: fault reaction, then FAULT until a fault reset."""
+    def inject_fault(self, code: int, *, persistent: bool = False) -> None:
+        """A drive fault with EMCY ``code``: fault reaction, then FAULT until a fault reset.
+
+        ``persistent``: the cause stays (a shorted motor phase) until ``clear_fault_cause()``; a
+        fault reset before then is refused with the EMCY again, as a real drive refuses it.
+        """
         with self._lock:
+            if persistent:
+                self.fault_cause = code
             self._enter_fault(code)
 
-    def inject_overcurrent(self) -> None:
-        self.inject_fault(EMCY_OVER_CURRENT)
+    def clear_fault_cause(self) -> None:
+        """The cause of a persistent fault is gone: the next fault reset clears the fault."""
+        with self._lock:
+            self.fault_cause = 0
+
+    def inject_overcurrent(self, *, persistent: bool = False) -> None:
+        self.inject_fault(EMCY_OVER_CURRENT, persistent=persistent)
 
     def inject_undervoltage(self) -> None:
         """DC-link under-voltage: bit 4 cleared, EMCY 0x3220; a powered stage faults, as drives do."""
@@ -513,9 +613,13 @@ class DriveEmulator:
         self._emcy(code)
 
     def _fault_reset(self) -> None:
-        """Transition 15. Over-current and RPDO time-out are gone once reset; missing voltage is not."""
+        """Transition 15. Over-current and RPDO time-out are gone once reset; missing voltage, or a
+        persistent cause, is not."""
         if not self.voltage_ok:
             self._emcy(EMCY_UNDER_VOLTAGE)  # the cause is still there: stay in fault
+            return
+        if self.fault_cause:
+            self._emcy(self.fault_cause)
             return
         self.error_code = 0
         self.power_state = S.SWITCH_ON_DISABLED  # transition 15
@@ -539,7 +643,7 @@ class DriveEmulatorBus:
             raise HalOpenError(
                 f"drive emulator: CAN bus {interface}:{channel} cannot be opened: {exc}"
             ) from exc
-        self._network = canopen.Network(self._bus)
+        self._network = _Link(self._bus)
         self._lock = threading.RLock()
         self.drives: dict[int, DriveEmulator] = {}
         self._thread: threading.Thread | None = None
@@ -554,6 +658,20 @@ class DriveEmulatorBus:
             self.drives[node_id] = drive
             return drive
 
+    # -- fault injection -------------------------------------------------------------------
+
+    def impair(self, impairment: LinkImpairment | None, *, seed: int = 0) -> None:
+        """A bad link from now on (None: a good one again; frames already late still arrive late)."""
+        with self._lock:
+            self._network.impair(impairment, seed)
+        log.info("emulator_link", impairment=None if impairment is None else str(impairment))
+
+    @property
+    def link_counts(self) -> tuple[int, int]:
+        """(frames lost, frames delayed) by the link impairment so far."""
+        with self._lock:
+            return self._network.dropped, self._network.delayed
+
     # -- lock-step -------------------------------------------------------------------------
 
     def step(self, now: float, dt: float | None = None) -> None:
@@ -561,6 +679,8 @@ class DriveEmulatorBus:
         if self._thread is not None:
             raise RuntimeError("step() while the emulator thread runs: stop() it first")
         with self._lock:
+            self._network.now = now
+            self._network.release()
             self._drain()
             for drive in self.drives.values():
                 drive.step(now, dt)
@@ -621,9 +741,12 @@ class DriveEmulatorBus:
         while not self._stop.is_set():
             wait = max(0.0, next_step - time.monotonic()) if realtime else 0.05
             msg = self._bus.recv(timeout=wait)
-            if msg is not None:
-                with self._lock:
-                    self._dispatch(msg)
+            with self._lock:
+                if realtime:  # serving() answers start-up requests with time standing still
+                    self._network.now = time.monotonic()
+                    self._network.release()
+                for m in self._network.arrived(msg):
+                    self._dispatch(m)
             if realtime and time.monotonic() >= next_step:
                 now = time.monotonic()
                 with self._lock:
@@ -634,9 +757,10 @@ class DriveEmulatorBus:
     def _drain(self, limit: int = 10000) -> None:
         for _ in range(limit):
             msg = self._bus.recv(timeout=0.0)
+            for m in self._network.arrived(msg):
+                self._dispatch(m)
             if msg is None:
                 return
-            self._dispatch(msg)
 
     def _dispatch(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame:

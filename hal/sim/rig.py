@@ -136,6 +136,10 @@ class SimRig:
             raise
         self._next_scan_t = self.sim.now() + SCAN_PERIOD_S
         self.steps = 0
+        self.cameras: list[SimCamera] = []  # fault injection reaches them here (dropout, frozen)
+        # Fault injection: the robot's computer stalls this long inside the control loop's next
+        # perception step (app.mission consumes it): simulated time passes, nothing is commanded.
+        self.compute_stall_s = 0.0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._error: BaseException | None = None
@@ -163,6 +167,7 @@ class SimRig:
     def open_camera(self, cfg: CameraConfig) -> SimCamera:
         camera = SimCamera(self, cfg)
         self._closers.insert(0, camera)
+        self.cameras.append(camera)
         return camera
 
     # ----------------------------------------------------------------------------- stepping
