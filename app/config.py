@@ -150,6 +150,7 @@ class NavigatorConfig:
     leg_timeout_s: float = 180.0  # one target not reached in this long (interlock stops excluded) -> lost
     lost_retries: int = 3  # lost this many times with no target reached in between -> stopped
     fault_hold_s: float = 2.0  # every fault must stay clear this long before init_rotate again
+    fault_timeout_s: float = 30.0  # a fault not cleared (for the hold time) this long -> stopped, giving up
     history: int = 256  # transitions kept for the service status and plots
     goal_m_s_min: float = 0.1  # a goal image is confirmed in a room when its best m_s there reaches this
 
@@ -294,6 +295,7 @@ POSITIVE: frozenset[str] = frozenset(
         "navigator.leg_timeout_s",
         "navigator.lost_retries",
         "navigator.fault_hold_s",
+        "navigator.fault_timeout_s",
         "navigator.history",
         "navigator.goal_m_s_min",
         "service.control_period_s",

@@ -250,6 +250,8 @@ TRANSITIONS: Final[list[dict[str, Any]]] = [
      "doc": "drive fault, stale sensor or interlock fault"},
     {"trigger": "recover", "source": "fault", "dest": "init_rotate", "conditions": ["faults_clear"],
      "doc": "every fault clear for navigator.fault_hold_s: start over (the robot may have moved)"},
+    {"trigger": "fault_timeout", "source": "fault", "dest": "stopped", "conditions": ["fault_persists"],
+     "doc": "a fault not cleared within navigator.fault_timeout_s (a drive that never comes back): give up"},
     {"trigger": "new_goal", "source": ["idle", "stopped"], "dest": "init_rotate",
      "conditions": ["goal_requested"], "before": ["_adopt_goal"],
      "doc": "a goal: rotate first to know the room"},
@@ -607,6 +609,13 @@ class Navigator:
         if self._clear_since is None or self._now - self._clear_since < self.cfg.fault_hold_s - _EPS:
             return False
         return self._because(f"faults clear for {self._now - self._clear_since:.1f} s")
+
+    def fault_persists(self) -> bool:
+        held = self._now - self._since  # wall time in fault: the interlock's stop does not pause it
+        if held < self.cfg.fault_timeout_s - _EPS:
+            return False
+        text = self._fault_text(self._obs) or "faults not clear for the hold time"
+        return self._because(f"fault not cleared in {held:.0f} s ({text}): giving up")
 
     def turn_done(self) -> bool:
         deg = math.degrees(self._turned)

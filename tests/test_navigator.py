@@ -65,6 +65,7 @@ CFG = NavigatorConfig(
     leg_timeout_s=30.0,
     lost_retries=2,
     fault_hold_s=1.0,
+    fault_timeout_s=5.0,
     history=64,
 )
 DT = 0.1
@@ -230,6 +231,10 @@ for _state in ("seek_transit", "approach_goal"):
 SCENARIOS.update(
     {
         ("recover", "fault", "init_rotate"): (Sim.to_fault, lambda s: [s.tick() for _ in range(12)]),
+        ("fault_timeout", "fault", "stopped"): (
+            Sim.to_fault,
+            lambda s: [s.tick(drive_fault="left wheel: overcurrent") for _ in range(50)],
+        ),
         ("resume", "stopped", "init_rotate"): (Sim.to_stopped, lambda s: s.tick(resume=True)),
         ("rotated", "init_rotate", "classify"): (
             Sim.to_init_rotate,
@@ -458,6 +463,25 @@ def test_fault_stops_and_recovers_to_init_rotate_after_the_hold_time() -> None:
     # The interlock's own fault is a fault too.
     sim.tick(safety_fault="scanner status 0x04")
     assert sim.state == "fault" and "interlock fault: scanner status 0x04" in sim.nav.status.reason
+
+
+def test_a_fault_that_never_clears_stops_the_mission_naming_it() -> None:
+    sim = Sim()
+    sim.to_seek("dock")
+    sim.tick(drive_fault="left drive (node 1): fault: 0x2310 over-current")
+    for _ in range(20):  # clear now and then, never for the hold time: the timer is not restarted
+        sim.tick(drive_fault="left drive (node 1): fault: 0x2310 over-current", safety_stop=True)
+        sim.tick()
+        assert sim.state == "fault"
+    for _ in range(round(CFG.fault_timeout_s / DT) - 40 - 1):
+        sim.tick(drive_fault="left drive (node 1): fault: 0x2310 over-current")
+    assert sim.state == "fault"
+    cmd = sim.tick(drive_fault="left drive (node 1): fault: 0x2310 over-current")
+    assert sim.state == "stopped" and cmd.mode is Mode.STOP and cmd.twist == Twist(0.0, 0.0)
+    assert cmd.status.reason == (
+        "fault not cleared in 5 s (drive fault: left drive (node 1): fault: 0x2310 over-current): giving up"
+    )
+    assert cmd.status.goal == goal()  # kept: a resume after the repair goes on with it
 
 
 def test_faults_in_idle_or_at_the_goal_change_nothing() -> None:
