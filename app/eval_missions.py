@@ -1,10 +1,14 @@
 """`roomnav eval missions`: image-goal missions in the simulator, many at once, with a report.
 
 Each episode: a start pose in one room and a goal *picture* taken in another (``app.sim_goals``),
-both drawn from the episode's seed; the robot gets the picture only. Success is the paper's
-question asked strictly: a declared stop within ``success_m`` (0.5 m) of where the picture was
-taken. SPL (success weighted by path length, Anderson et al. 2018) divides the shortest
-collision-free path (grid Dijkstra at the robot's clearance) by the path driven.
+both drawn from the episode's seed; the robot gets the picture only. ``--methods`` runs the same
+(start, goal) pairs with each method: ``roomnav`` (the picture) and ``amcl``, the classical
+baseline (``app.baseline``: LiDAR Monte Carlo localisation on a map of the unchanged site, A*,
+pure pursuit), which is given the goal *pose*, where the picture was taken, and an initial pose
+as an operator gives one (the true start plus noise); its localisation error is reported too.
+Success is the paper's question asked strictly: a declared stop within ``success_m`` (0.5 m) of
+where the picture was taken. SPL (success weighted by path length, Anderson et al. 2018) divides
+the shortest collision-free path (grid Dijkstra at the robot's clearance) by the path driven.
 
 Episodes run in worker processes (``--jobs``, one per core): each builds its own simulator and
 onnxruntime session, so results do not depend on the number of workers.
@@ -29,6 +33,7 @@ import numpy as np
 __all__ = ["Episode", "EpisodeResult", "plan_episodes", "register_action", "run_episode", "shortest_path_m"]
 
 SUCCESS_M = 0.5
+METHODS = ("roomnav", "amcl")
 ROBOT_CLEARANCE_M = 0.35  # grid cells this far from obstacles are drivable for the shortest path
 
 
@@ -43,6 +48,7 @@ class Episode:
     start: tuple[float, float, float]  # x, y, yaw
     goal: tuple[float, float, float]  # where the goal picture was taken
     shortest_m: float
+    method: str = "roomnav"  # "roomnav" (goal picture) | "amcl" (classical baseline, goal pose)
 
 
 @dataclass
@@ -63,6 +69,8 @@ class EpisodeResult:
     tick_p95_ms: float
     error: str = ""
     trajectory: list[tuple[float, float, float, str]] = field(default_factory=list)
+    loc_error_median_m: float = math.nan  # amcl: |estimate - true position|, median over the cycles
+    loc_error_max_m: float = math.nan  # ... and the largest
 
 
 def shortest_path_m(world: Any, start: tuple[float, float], goal: tuple[float, float]) -> float:
@@ -94,9 +102,11 @@ def shortest_path_m(world: Any, start: tuple[float, float], goal: tuple[float, f
     return math.nan
 
 
-def plan_episodes(world: str, variants: list[str], episodes: int, seed: int) -> list[Episode]:
-    """Start poses and goal views for every variant; the same (start, goal) pairs in each variant,
-    so that the variants differ only in the scene."""
+def plan_episodes(
+    world: str, variants: list[str], episodes: int, seed: int, methods: tuple[str, ...] = ("roomnav",)
+) -> list[Episode]:
+    """Start poses and goal views for every method and variant; the same (start, goal) pairs in
+    each, so that the variants differ only in the scene and the methods only in the method."""
     from hal.sim.simulator import Simulator
     from hal.sim.world import load_world
 
@@ -125,10 +135,12 @@ def plan_episodes(world: str, variants: list[str], episodes: int, seed: int) -> 
                 sx, sy = x + rng.uniform(-2.0, 2.0), y + rng.uniform(-2.0, 2.0)
             yaw = float(rng.uniform(-math.pi, math.pi))
             pairs.append((k, int(rng.integers(1 << 30)), start_room, goal_room, (sx, sy, yaw)))
-    for variant in variants:
-        for k, ep_seed, start_room, goal_room, start in pairs:
-            unset = (0.0, 0.0, 0.0)  # the goal view is drawn in the worker, in the episode's scene
-            out.append(Episode(world, variant, k, ep_seed, start_room, goal_room, start, unset, math.nan))
+    for method in methods:
+        for variant in variants:
+            for k, ep_seed, start_room, goal_room, start in pairs:
+                unset = (0.0, 0.0, 0.0)  # the goal view is drawn in the worker, in the episode's scene
+                out.append(Episode(world, variant, k, ep_seed, start_room, goal_room, start, unset, math.nan,
+                                   method))
     return out
 
 
@@ -143,9 +155,10 @@ def _goal_view(ep: Episode, map_dir: Path, cfg: Any) -> tuple[Any, np.ndarray]:
 
 def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float) -> EpisodeResult:
     """One episode, in this process (a worker)."""
+    from app.baseline.mission import run_baseline_mission
     from app.config import load_config
     from app.log import setup_logging
-    from app.mission import run_sim_mission
+    from app.mission import MissionResult, run_sim_mission
     from hal.sim.geometry import Pose2D
     from hal.sim.world import load_world
 
@@ -160,11 +173,24 @@ def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float
         shortest = shortest_path_m(world, ep.start[:2], (goal_pose.x, goal_pose.y))
         goal = (goal_pose.x, goal_pose.y, goal_pose.yaw)
         ep = Episode(**{**asdict(ep), "goal": goal, "shortest_m": shortest})
-        res = run_sim_mission(
-            cfg, md, world=ep.world, variant=None if ep.variant == "base" else ep.variant,
-            start=Pose2D(*ep.start), goal_image=image, goal_pose=(goal_pose.x, goal_pose.y),
-            max_time_s=max_time_s, seed=ep.seed,
-        )
+        variant = None if ep.variant == "base" else ep.variant
+        res: MissionResult
+        if ep.method == "amcl":
+            # the same goal view as roomnav's, given as the pose it was taken from
+            res = run_baseline_mission(
+                cfg, world=ep.world, variant=variant, start=Pose2D(*ep.start), goal_pose=goal_pose,
+                max_time_s=max_time_s, seed=ep.seed,
+            )
+            loc = (res.loc_error_median_m, res.loc_error_max_m)
+        elif ep.method == "roomnav":
+            res = run_sim_mission(
+                cfg, md, world=ep.world, variant=variant,
+                start=Pose2D(*ep.start), goal_image=image, goal_pose=(goal_pose.x, goal_pose.y),
+                max_time_s=max_time_s, seed=ep.seed,
+            )
+            loc = (math.nan, math.nan)
+        else:
+            raise ValueError(f"unknown method {ep.method!r} (valid: {', '.join(METHODS)})")
     except Exception as exc:  # an episode that cannot run is a failed episode with its reason
         return EpisodeResult(ep, False, False, "error", "", 0.0, math.inf, 0.0, 0.0, 0, 0, 0,
                              time.perf_counter() - t0, math.nan, f"{type(exc).__name__}: {exc}")
@@ -176,7 +202,8 @@ def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float
     traj = res.trajectory[::10]
     return EpisodeResult(ep, res.success, res.declared, res.final_state, res.reason, res.sim_time_s,
                          res.distance_to_goal_m, res.path_length_m, spl, res.collisions, res.interlock_stops,
-                         res.replans, time.perf_counter() - t0, p95, trajectory=traj)
+                         res.replans, time.perf_counter() - t0, p95, trajectory=traj,
+                         loc_error_median_m=loc[0], loc_error_max_m=loc[1])
 
 
 def _worker(args: tuple[Episode, str, str | None, float]) -> EpisodeResult:
@@ -185,10 +212,13 @@ def _worker(args: tuple[Episode, str, str | None, float]) -> EpisodeResult:
 
 def summarise(results: list[EpisodeResult]) -> list[dict[str, Any]]:
     rows = []
-    for variant in dict.fromkeys(r.episode.variant for r in results):
-        rs = [r for r in results if r.episode.variant == variant]
+    for method, variant in dict.fromkeys((r.episode.method, r.episode.variant) for r in results):
+        rs = [r for r in results if r.episode.variant == variant and r.episode.method == method]
         ok = [r for r in rs if r.success]
+        loc_med = [r.loc_error_median_m for r in rs if math.isfinite(r.loc_error_median_m)]
+        loc_max = [r.loc_error_max_m for r in rs if math.isfinite(r.loc_error_max_m)]
         rows.append({
+            "method": method,
             "variant": variant,
             "episodes": len(rs),
             "success": len(ok) / len(rs),
@@ -198,21 +228,27 @@ def summarise(results: list[EpisodeResult]) -> list[dict[str, Any]]:
             "time_to_goal_s": float(np.median([r.time_s for r in ok])) if ok else math.nan,
             "replans": sum(r.replans for r in rs),
             "final_error_m": float(np.median([r.distance_to_goal_m for r in ok])) if ok else math.nan,
+            # median over the episodes of each episode's median error; the largest error of any
+            "loc_error_median_m": float(np.median(loc_med)) if loc_med else math.nan,
+            "loc_error_max_m": float(max(loc_max)) if loc_max else math.nan,
         })
     return rows
 
 
-def table(rows: list[dict[str, Any]], method: str = "roomnav") -> str:
+def table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| method | variant | episodes | success | SPL | collisions | interlock stops "
-        "| time to goal (median, s) | replans | stop error (median, m) |"
+        "| time to goal (median, s) | replans | stop error (median, m) "
+        "| localisation error (median / max, m) |"
     )
-    lines = [head, "|" + "---|" * 10]
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
+        med, top = r.get("loc_error_median_m", math.nan), r.get("loc_error_max_m", math.nan)
+        loc = f"{med:.2f} / {top:.2f}" if math.isfinite(med) else "-"  # roomnav has no metric estimate
         lines.append(
-            f"| {method} | {r['variant']} | {r['episodes']} | {100 * r['success']:.0f} % | {r['spl']:.2f} | "
-            f"{r['collisions']} | {r['interlock_stops']} | {r['time_to_goal_s']:.0f} | {r['replans']} | "
-            f"{r['final_error_m']:.2f} |"
+            f"| {r.get('method', 'roomnav')} | {r['variant']} | {r['episodes']} | "
+            f"{100 * r['success']:.0f} % | {r['spl']:.2f} | {r['collisions']} | {r['interlock_stops']} | "
+            f"{r['time_to_goal_s']:.0f} | {r['replans']} | {r['final_error_m']:.2f} | {loc} |"
         )
     return "\n".join(lines)
 
@@ -220,23 +256,30 @@ def table(rows: list[dict[str, Any]], method: str = "roomnav") -> str:
 def _plots(results: list[EpisodeResult], world: str, out: Path) -> list[Path]:
     from PIL import ImageDraw
 
+    from app.baseline.control import BASELINE_STATE_COLOURS
     from app.demo import STATE_COLOURS
     from hal.sim.plan_view import plan_image, save_png, world_to_pixels
     from hal.sim.world import load_world
 
     paths = []
     w = load_world(world)
-    for variant in dict.fromkeys(r.episode.variant for r in results):
-        image = plan_image(w, title=f"roomnav eval missions: {world} / {variant}")
+    colours = {**STATE_COLOURS, **BASELINE_STATE_COLOURS}
+    for method, variant in dict.fromkeys((r.episode.method, r.episode.variant) for r in results):
+        # roomnav's plots keep their names (reports link them); other methods' carry the method
+        name = variant if method == "roomnav" else f"{method}-{variant}"
+        title = f"roomnav eval missions: {world} / {variant}"
+        if method != "roomnav":
+            title += f" / {method}"
+        image = plan_image(w, title=title)
         px = world_to_pixels(w)
         draw = ImageDraw.Draw(image)
-        for r in [r for r in results if r.episode.variant == variant][:6]:
+        for r in [r for r in results if r.episode.variant == variant and r.episode.method == method][:6]:
             for (_, xa, ya, sa), (_, xb, yb, _) in zip(r.trajectory, r.trajectory[1:], strict=False):
-                draw.line([px(xa, ya), px(xb, yb)], fill=STATE_COLOURS.get(sa, (0, 0, 0)), width=3)
+                draw.line([px(xa, ya), px(xb, yb)], fill=colours.get(sa, (0, 0, 0)), width=3)
             gx, gy = px(r.episode.goal[0], r.episode.goal[1])
             colour = (0, 160, 0) if r.success else (220, 0, 0)
             draw.ellipse([gx - 7, gy - 7, gx + 7, gy + 7], outline=colour, width=3)
-        p = out / f"missions-{world}-{variant}.png"
+        p = out / f"missions-{world}-{name}.png"
         save_png(image, p)
         paths.append(p)
     return paths
@@ -250,7 +293,13 @@ def _cmd(args: argparse.Namespace) -> int:
         sys.stderr.write(f"roomnav: no map at {map_dir} (give --map, or ship one for {args.world})\n")
         return 2
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    episodes = plan_episodes(args.world, variants, args.episodes, args.seed)
+    methods = tuple(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        given = ", ".join(unknown) or "(none)"
+        sys.stderr.write(f"roomnav: unknown method {given} (valid: {', '.join(METHODS)})\n")
+        return 2
+    episodes = plan_episodes(args.world, variants, args.episodes, args.seed, methods)
     jobs = [(ep, str(map_dir), args.config, args.max_time) for ep in episodes]
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
@@ -260,9 +309,11 @@ def _cmd(args: argparse.Namespace) -> int:
             e = r.episode
             mark = "OK  " if r.success else "FAIL"
             sys.stdout.write(
-                f"{mark} {e.variant:9s} #{e.index:02d} {e.start_room}->{e.goal_room}: {r.final_state}, "
+                f"{mark} {e.method:7s} {e.variant:9s} #{e.index:02d} {e.start_room}->{e.goal_room}: "
+                f"{r.final_state}, "
                 f"{r.time_s:.0f} s, stop {r.distance_to_goal_m:.2f} m from the goal, path {r.path_m:.1f} m "
                 f"(shortest {e.shortest_m:.1f}), collisions {r.collisions}, replans {r.replans}"
+                f"{f', localisation error {r.loc_error_max_m:.2f} m max' if e.method == 'amcl' else ''}"
                 f"{' - ' + (r.error or r.reason) if not r.success else ''}\n"
             )
             sys.stdout.flush()
@@ -280,7 +331,7 @@ def _cmd(args: argparse.Namespace) -> int:
              "episodes": [{**asdict(r), "trajectory": None} for r in results]}, indent=1, default=str) + "\n")
         md = [f"# Missions: {args.world}", "",
               f"`roomnav eval missions --world {args.world} --variants {args.variants} "
-              f"--episodes {args.episodes} "
+              f"--episodes {args.episodes} --methods {','.join(methods)} "
               f"--seed {args.seed}`", "", text, ""] + [f"![{p.stem}]({p.name})" for p in plots]
         (out / f"missions-{args.world}.md").write_text("\n".join(md) + "\n")
         sys.stdout.write(f"report: {out / f'missions-{args.world}.md'}\n")
@@ -294,6 +345,8 @@ def register_action(actions: argparse._SubParsersAction[argparse.ArgumentParser]
     p.add_argument("--config", default=None, help="TOML configuration (default: the map's roomnav.toml)")
     p.add_argument("--variants", default="base,moved,obstacles,covered,dim")
     p.add_argument("--episodes", type=int, default=20, help="episodes per variant")
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help="comma-separated: roomnav (goal picture), amcl (classical baseline, goal pose)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=2, help="worker processes (one per core)")
     p.add_argument("--max-time", type=float, default=400.0, help="simulated seconds per episode")
