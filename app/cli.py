@@ -134,6 +134,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.commands.roomnet",
     "app.commands.sim",
     "app.commands.service",
+    "app.commands.fuzz",
 )
 
 
