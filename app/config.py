@@ -10,6 +10,7 @@ or bare words as strings).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 import types
@@ -342,7 +343,15 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+        # TOML has nan and inf: nan passes every range check below (each comparison is false) and
+        # inf is no distance or time-out a robot can use. An int past a float's range is neither.
+        try:
+            number = float(value)
+        except OverflowError:  # only an int overflows here
+            raise ConfigError(f"{where}: expected a finite number, got an integer too large") from None
+        if not math.isfinite(number):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return number
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
@@ -396,12 +405,20 @@ def _env_overrides(environ: Mapping[str, str]) -> dict[str, Any]:
             continue
         try:
             value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
+        except (ValueError, RecursionError):  # TOMLDecodeError, and what tomllib lets through (load_config)
             value = raw  # a bare word is a string
         node = out
-        for part in path[:-1]:
-            node = node.setdefault(part, {})
-        node[path[-1]] = value
+        for i, part in enumerate(path):
+            # ROOMNAV__DRIVE=x beside ROOMNAV__DRIVE__CHANNEL=y: a value and a table at one key.
+            last = i == len(path) - 1
+            there = node.get(part)
+            if there is not None and isinstance(there, dict) == last:
+                where = ENV_PREFIX + "__".join(path[: i + 1]).upper()
+                raise ConfigError(f"environment: {name} and another variable both set {where}")
+            if last:
+                node[part] = value
+            else:
+                node = node.setdefault(part, {})
     return out
 
 
@@ -422,6 +439,8 @@ def config_from_dict(table: Mapping[str, Any], source: str = "<config>") -> Conf
         return cfg
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
+    except RecursionError:  # a table nested thousands deep (dotted keys), shown in an error message
+        raise ConfigError(f"{source}: tables nested too deeply") from None
 
 
 def _check_cross_keys(cfg: Config) -> None:
@@ -500,10 +519,17 @@ def load_config(path: str | Path | None = None, environ: Mapping[str, str] | Non
             table = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        except ValueError as exc:  # tomllib lets int()'s own error through: more than 4300 digits
+            raise ConfigError(f"{p}: not valid TOML: {str(exc).split(';')[0]}") from None
+        except RecursionError:  # ... and Python's, for arrays or inline tables nested past its limit
+            raise ConfigError(f"{p}: not valid TOML: arrays or inline tables nested too deeply") from None
     overrides = _env_overrides(os.environ if environ is None else environ)
     if overrides:
-        table = _merge(table, overrides)
         source += " (+ROOMNAV__ environment)"
+        try:
+            table = _merge(table, overrides)
+        except RecursionError:  # a file table and a variable's path both thousands deep
+            raise ConfigError(f"{source}: tables nested too deeply") from None
     return config_from_dict(table, source)
 
 

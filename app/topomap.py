@@ -29,7 +29,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, Final, Literal, TypeGuard
 
 import cv2
 import networkx as nx
@@ -476,6 +476,10 @@ def read_map_json(root: Path) -> dict[str, Any]:
         raise MapError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except json.JSONDecodeError as exc:
         raise MapError(f"{path}: bad JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except ValueError as exc:  # json lets int()'s own error through: a number of more than 4300 digits
+        raise MapError(f"{path}: bad JSON: {str(exc).split(';')[0]}") from None
+    except RecursionError:  # ... and Python's, for arrays or objects nested past its limit
+        raise MapError(f"{path}: bad JSON: arrays or objects nested too deeply") from None
     if not isinstance(doc, dict):
         raise MapError(f"{path}: expected a JSON object, got {type(doc).__name__}")
     if doc.get("format") != MAP_FORMAT:
@@ -486,6 +490,16 @@ def read_map_json(root: Path) -> dict[str, Any]:
             f"{path}: schema_version {version!r} is not supported (this roomnav reads {SCHEMA_VERSION})"
         )
     return doc
+
+
+def _finite(v: Any) -> TypeGuard[int | float]:
+    """A JSON number that is a finite float: not a bool, not NaN or Infinity (json reads both)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int past a float's range (isfinite converts it first)
+        return False
 
 
 class _Reader:
@@ -512,7 +526,7 @@ class _Reader:
         v = obj.get(key) if optional else self.get(obj, key, where)
         if v is None and optional:
             return None
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        if not _finite(v):
             raise self.fail(f"{where}.{key}", f"expected a finite number, got {v!r}")
         return float(v)
 
@@ -548,7 +562,7 @@ class _Reader:
         items = self.list_(obj, key, where, default=[])
         out = []
         for i, v in enumerate(items):
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            if not _finite(v):
                 raise self.fail(f"{where}.{key}[{i}]", f"expected a finite number, got {v!r}")
             out.append(float(v))
         return tuple(out)
@@ -596,9 +610,7 @@ def parse_graph(doc: Mapping[str, Any], path: Path) -> RoomGraph:
         st = rd.obj(o.get("stats", {}), f"{where}.stats")
         centroid = st.get("centroid")
         if centroid is not None and not (
-            isinstance(centroid, list)
-            and len(centroid) == 2
-            and all(isinstance(c, int | float) for c in centroid)
+            isinstance(centroid, list) and len(centroid) == 2 and all(_finite(c) for c in centroid)
         ):
             raise rd.fail(f"{where}.stats.centroid", f"expected [x, y] or null, got {centroid!r}")
         stats = RoomStats(
@@ -811,10 +823,14 @@ def check_image_files(root: Path, graph: RoomGraph, *, decode: bool = True) -> I
     mismatch: list[str] = []
     for image_id, img in graph.images.items():
         path = root / img.file
-        if not path.is_file():
+        try:
+            data = path.read_bytes() if path.is_file() else None
+        except OSError as exc:  # a name too long for the file system (a 300-character id), no permission
+            unreadable.append(f"{path}: cannot read: {exc.strerror or exc} (image {image_id})")
+            continue
+        if data is None:
             unreadable.append(f"{path}: missing (image {image_id}{_used_by(graph, image_id)})")
             continue
-        data = path.read_bytes()
         if decode:
             try:
                 rgb = _decode_png(data, path)
