@@ -103,15 +103,28 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     cfg = _config(args)
     _setup_logs(cfg, args)
+    if args.faults and args.hardware:
+        raise CliError("--faults is for the simulated mission, not the --hardware demo")
     if args.hardware:
         from app import hal_demo
 
         return hal_demo.main(cfg, duration_s=args.duration, out_dir=Path(args.out))
     from app import demo
+    from app.faults import FAULTS, FaultSpecError
 
+    if args.faults == "list":
+        for kind in FAULTS.values():
+            sys.stdout.write(f"{kind.name:18s} at {kind.at_s:g} s for {kind.duration_s:g} s: {kind.what}\n")
+        return 0
     # Without --config the demo uses its map's own site tuning.
     site_cfg = cfg if args.config is not None else None
-    return demo.main(site_cfg, variant=args.variant, out_dir=Path(args.out), max_time_s=args.max_time)
+    try:
+        return demo.main(
+            site_cfg, variant=args.variant, out_dir=Path(args.out), max_time_s=args.max_time,
+            faults=args.faults,
+        )
+    except FaultSpecError as exc:
+        raise CliError(f"--faults: {exc}") from None
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
@@ -171,6 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     m.add_argument("--duration", type=float, default=3.0, help="hardware demo: seconds")
     m.add_argument("--out", default="out/demo", help="folder for the demo's outputs")
+    m.add_argument(
+        "--faults", default=None, metavar="SPEC",
+        help="inject faults: name[@t][:duration],... (t, duration in simulated s; 'list' lists them)",
+    )
     m.set_defaults(func=_cmd_demo, quiet_logs=True)
 
     c = sub.add_parser("config", help="check a configuration file, or print the key reference")

@@ -5,7 +5,8 @@ view rendered at a seeded pose that the robot is never told; success is a declar
 0.5 m of it). It runs init_rotate, classify, plan, seek transit, reached ... goal reached through the real
 drivers (CiA-402 client on a virtual CAN bus, S300 reader on telegram bytes, the interlock in
 front of the drives), printing every state change, then writes a top-down trajectory PNG with
-the states coloured and a JSON-lines log of the mission.
+the states coloured and a JSON-lines log of the mission. ``--faults`` (app.faults) injects faults
+on the way and says for each when it was reported, when the wheels stood, when they moved again.
 """
 
 from __future__ import annotations
@@ -104,7 +105,18 @@ def demo_goal(map_dir: Path, cfg: Config, variant: str | None) -> tuple[Any, np.
     return view.pose, view.image
 
 
-def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: float = 600.0) -> int:
+def main(
+    cfg: Config | None,
+    *,
+    variant: str | None,
+    out_dir: Path,
+    max_time_s: float = 600.0,
+    faults: str | None = None,
+) -> int:
+    """The mission; ``faults`` a ``--faults`` spec (``app.faults.parse_faults``; FaultSpecError)."""
+    from app.faults import FaultWatch
+
+    watch = FaultWatch(faults, say=_say) if faults else None  # a bad spec fails before any work
     map_dir = demo_map_dir()
     if not (map_dir / "map.json").is_file():
         _say(f"roomnav demo: the shipped demo map is missing ({map_dir}); rebuild: app/demo_maps/rebuild.sh")
@@ -120,17 +132,17 @@ def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: 
         f"{DEMO_START}; its goal is the picture {goal_png} (taken in the {DEMO_GOAL_ROOM} room at "
         f"x {goal_pose.x:.2f} y {goal_pose.y:.2f}; the robot is given only the picture)"
     )
-    last = {"state": "", "activity": ""}
+    last = {"state": "", "activity": "", "reason": ""}
 
     def progress(r: CycleReport) -> None:
         activity = r.activity.split(" at (")[0]
-        if r.state != last["state"]:
+        if r.state != last["state"] or r.reason != last["reason"]:  # a replan keeps the state
             _say(f"[{r.now:6.1f} s] {r.state:13s} {r.reason}")
         elif activity != last["activity"] and not activity.startswith("homing:"):
             _say(f"[{r.now:6.1f} s]   {activity}  (room {r.room or '-'}, m_s {r.m_s:.2f})")
         elif activity.startswith("homing:") and not last["activity"].startswith("homing:"):
             _say(f"[{r.now:6.1f} s]   {r.activity}")
-        last["state"], last["activity"] = r.state, activity
+        last["state"], last["activity"], last["reason"] = r.state, activity, r.reason
 
     result = run_sim_mission(
         cfg,
@@ -142,6 +154,8 @@ def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: 
         goal_pose=(goal_pose.x, goal_pose.y),
         max_time_s=max_time_s,
         on_cycle=progress,
+        events=watch.events(seed=0) if watch is not None else (),
+        probe=watch.probe if watch is not None else None,
     )
     png = out_dir / "trajectory.png"
     draw_trajectory(result, DEMO_WORLD, variant, png, goal=(goal_pose.x, goal_pose.y))
@@ -159,5 +173,9 @@ def main(cfg: Config | None, *, variant: str | None, out_dir: Path, max_time_s: 
         f"interlock stops {result.interlock_stops}, replans {result.replans}, "
         f"control tick p95 {p95:.1f} ms"
     )
+    if watch is not None:
+        _say(f"faults: {len(result.faults)} reported by the robot")
+        for rec in watch.finish(result):
+            _say(f"  {rec.line()}")
     _say(f"wrote {png}, {goal_png} and {log_path}")
     return 0 if result.success else 1

@@ -65,6 +65,8 @@ GOAL_FRESH_S = 1.0  # ... made within this long
 GOAL_M_S_AT = 0.25  # ... and the view scores at least this against the goal picture (~0.5 at it)
 GOAL_APPROACH_M_S = 0.2  # goal in sight, no pose estimate yet: close in at this speed
 GOAL_STALE_S = 4.0  # at the estimate with no new estimate for this long: the estimate is dropped
+DRIVE_FAULT_RESET_S = 1.0  # simulated missions: a drive fault is reset this long after it appears, and again
+LOOP_GAP_S = 0.5  # no cycle for this long: past the drives' RPDO deadline (0.35 s), they stopped on their own
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +100,8 @@ class ControlLoop:
         *,
         lockstep: bool,
         yaw: Callable[[], float] | None = None,
+        drive_fault_reset_s: float | None = None,
+        perception_hook: Callable[[float], float] | None = None,
     ) -> None:
         self.cfg = cfg
         self.topomap = topomap
@@ -147,6 +151,15 @@ class ControlLoop:
         self._now = 0.0
         self._open_heading = 0.0  # avoidance's last open heading (rad, left positive)
         self._goal_est: GoalEstimate | None = None  # homing's fused estimate, this tick
+        # While a drive reports a fault, a CiA-402 fault reset every this many seconds (None: the
+        # service's re-activation recovers instead); the interlock re-enables once it is clear.
+        self._fault_reset_s = drive_fault_reset_s
+        self._fault_reset_at: float | None = None
+        # Lock-step fault injection: runs inside the perception step, returns the time it returned.
+        self._perception_hook = perception_hook
+        self._last_frame: tuple[float, int] | None = None  # (timestamp, frame number) of the last frame
+        self._last_cycle: float | None = None  # when the last cycle read the drives
+        self._rejects_ok = (0.0, 0.0)  # the scanner reader's (CRC, cut short) counts at the last good scan
 
     # ------------------------------------------------------------------------- requests
 
@@ -392,7 +405,15 @@ class ControlLoop:
             frame = self.camera.read(timeout=0.5)
         except HalTimeout:
             frame = None
-            stale.append("camera")
+            stale.append("camera (no frame)")
+        if frame is not None:
+            seen = (frame.timestamp, frame.frame_number)
+            if seen == self._last_frame:
+                # A frozen camera hands out its last frame again: no new view (and RoomNet's
+                # memories must not fill with one image), the same fault as no frame at all.
+                stale.append(f"camera (frozen: frame {frame.frame_number} again)")
+                frame = None
+            self._last_frame = seen
         self._frame = frame
         t1 = time.perf_counter()
         timings["camera"] = (t1 - t0) * 1e3  # waiting for (or, simulated, rendering) the frame
@@ -402,9 +423,16 @@ class ControlLoop:
             timings["perception"] = (t1b - t1) * 1e3
             query = self.matcher.describe(frame.color)
             timings["features"] = (time.perf_counter() - t1b) * 1e3
+        if self._perception_hook is not None:
+            now = self._perception_hook(now)  # a stalled step returns later: the drives are read then
+            self._now = now
+        if self._last_cycle is not None and now - self._last_cycle > LOOP_GAP_S:
+            stale.append(f"control loop (no cycle for {now - self._last_cycle:.1f} s)")
+        self._last_cycle = now
         t_drive = time.perf_counter()
         safety = self.drive.poll(now) if self.lockstep else self.drive.status(now)
         wheels = self.drive.update(now)
+        self._reset_faults(now, wheels.fault)
         pose = self.odometry.update(wheels)
         timings["drive_in"] = (time.perf_counter() - t_drive) * 1e3
         t_open = time.perf_counter()
@@ -424,7 +452,7 @@ class ControlLoop:
             yaw=self._yaw() if self._yaw is not None else pose.yaw,
             drive_fault=wheels.fault or None,
             stale=tuple(stale),
-            safety_fault=safety.reason if safety.reason.startswith("scanner") else None,
+            safety_fault=self._scanner_fault(safety.reason),
             safety_stop=safety.state is SafetyState.STOPPED,
             goal=self._pending.pop("goal", None),
             stop=bool(self._pending.pop("stop", False)),
@@ -459,6 +487,32 @@ class ControlLoop:
             self._activity(),
             _describe(cmd.target),
         )
+
+    def _reset_faults(self, now: float, fault: str) -> None:
+        """A drive fault: fault reset after ``drive_fault_reset_s`` and again while it lasts (a
+        drive still in fault gets the reset edge from the client every other cycle anyway)."""
+        if not fault or self._fault_reset_s is None:
+            self._fault_reset_at = None
+            return
+        if self._fault_reset_at is None:
+            self._fault_reset_at = now + self._fault_reset_s  # a moment first: no reset storm on a trip
+        elif now >= self._fault_reset_at - 1e-6:
+            self._fault_reset_at = now + self._fault_reset_s
+            log.info("drive_fault_reset", fault=fault, t=round(now, 2))
+            self.drive.fault_reset()
+
+    def _scanner_fault(self, reason: str) -> str | None:
+        """The interlock's scanner fault (silent, status error, reader failure), with what the reader
+        rejected since the last good scan: a CRC storm or cut-off telegrams look silent otherwise."""
+        extra = self.lidar.stats.extra
+        rejects = (extra.get("crc_errors", 0.0), extra.get("truncated", 0.0))
+        if not reason.startswith("scanner"):
+            self._rejects_ok = rejects
+            return None
+        crc, cut = (int(a - b) for a, b in zip(rejects, self._rejects_ok, strict=True))
+        why = [f"{crc} telegrams failed CRC"] if crc else []
+        why += [f"{cut} cut short"] if cut else []
+        return f"{reason} ({', '.join(why)})" if why else reason
 
     def _activity(self) -> str:
         pose = self.odometry.pose
@@ -592,6 +646,7 @@ class MissionResult:
     tick_ms: list[float] = field(default_factory=list)
     goal_room: str = ""
     final_room: str = ""
+    faults: list[tuple[float, str]] = field(default_factory=list)  # t, reason: each time it entered fault
 
 
 def run_sim_mission(
@@ -609,11 +664,13 @@ def run_sim_mission(
     on_cycle: Callable[[CycleReport], None] | None = None,
     seed: int = 0,
     events: Sequence[tuple[float, Callable[[SimRig], None]]] = (),
+    probe: Callable[[SimRig, CycleReport], None] | None = None,
 ) -> MissionResult:
     """Run one mission in lock-step: the robot starts at ``start`` and must reach the place in
     ``goal_image`` (a picture, resolved to a room by RoomNet and matching) or, for tests, the map
     image ``goal_image_id``. ``events`` are (time, action) pairs applied to the rig on the way
-    (kidnapping the robot, injecting faults)."""
+    (kidnapping the robot, injecting faults: ``app.faults.fault_events``). ``probe(rig, report)``
+    runs after every cycle (tests and the fault demo look at the emulated drives there)."""
     from app.goal import goal_from_map_image, resolve_goal
     from app.topomap import load_map
     from hal.config import CameraConfig
@@ -641,7 +698,11 @@ def run_sim_mission(
         interlock = SafetyInterlock(raw_drive, lidar, cfg.safety, kinematics=kin, clock=rig.now)
         interlock.enable()
         wait_until(rig, lambda: interlock.update(rig.now()).enabled, 2.0)
-        loop = ControlLoop(cfg, topomap, perception, camera, lidar, interlock, kin, lockstep=True)
+        loop = ControlLoop(
+            cfg, topomap, perception, camera, lidar, interlock, kin, lockstep=True,
+            drive_fault_reset_s=DRIVE_FAULT_RESET_S,
+            perception_hook=lambda now: _perception_returns(rig, now),
+        )
         loop.request_goal(goal)
         steps = max(1, round(control_period_s / rig.sim.dt))
         result = MissionResult(False, False, "", "", 0.0, math.inf, 0.0, 0, 0, 0)
@@ -657,8 +718,13 @@ def run_sim_mission(
             result.trajectory.append((rig.now(), p.x, p.y, report.state))
             result.path_length_m += math.hypot(p.x - last[0], p.y - last[1])
             last = (p.x, p.y)
+            entered = len(result.trajectory) < 2 or result.trajectory[-2][3] != "fault"
+            if report.state == "fault" and entered:
+                result.faults.append((report.now, report.reason))
             if on_cycle is not None:
                 on_cycle(report)
+            if probe is not None:
+                probe(rig, report)
             status = loop.navigator.status
             if status.declared_stop or report.state in ("stopped",):
                 break
@@ -683,6 +749,16 @@ def run_sim_mission(
         interlock.stop()
         interlock.update(rig.now())
     return result
+
+
+def _perception_returns(rig: SimRig, now: float) -> float:
+    """Lock-step: a stall asked for on the rig (``compute_stall_s``) happens here, inside the
+    perception step: the world and the drives go on for that long while the loop commands nothing."""
+    stall, rig.compute_stall_s = rig.compute_stall_s, 0.0
+    if stall <= 0.0:
+        return now
+    log.warning("perception_stalled", seconds=stall, t=round(now, 2))
+    return rig.advance(stall)
 
 
 __all__ = ["ControlLoop", "CycleReport", "MissionResult", "run_sim_mission"]

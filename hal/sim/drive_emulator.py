@@ -288,7 +288,7 @@ class DriveEmulator:
         """A drive fault with EMCY ``code``: fault reaction, then FAULT until a fault reset.
 
         ``persistent``: the cause stays (a shorted motor phase) until ``clear_fault_cause()``; a
-        fault reset before then is refused with the EMCY again, as a real drive refuses it.
+        fault reset before then is refused, as a real drive refuses it.
         """
         with self._lock:
             if persistent:
@@ -619,8 +619,7 @@ class DriveEmulator:
             self._emcy(EMCY_UNDER_VOLTAGE)  # the cause is still there: stay in fault
             return
         if self.fault_cause:
-            self._emcy(self.fault_cause)
-            return
+            return  # the cause is still there: stay in fault; the error is unchanged, so no new EMCY
         self.error_code = 0
         self.power_state = S.SWITCH_ON_DISABLED  # transition 15
         self._emcy(0x0000)
