@@ -190,7 +190,12 @@ class BaselineLoop:
         phase = self.follower.phase
         if phase is FollowPhase.DONE:
             self.state = "goal_reached"
-            self.reason = f"estimate within {self.baseline.follower.xy_tolerance_m:.2f} m of the goal pose"
+            short = self.follower.held_short
+            if short is None:
+                tol = self.baseline.follower.xy_tolerance_m
+                self.reason = f"estimate within {tol:.2f} m of the goal pose"
+            else:
+                self.reason = f"estimate {short:.2f} m from the goal pose, held short by the protective field"
             self.declared = True
             return Twist()
         self.state = phase.value
@@ -253,6 +258,10 @@ class BaselineLoop:
         phase = self._stuck - STUCK_CYCLES
         if phase == 0:
             log.info("baseline_stuck", x=round(pose.x, 2), y=round(pose.y, 2))
+            if self.follower is not None and self.follower.accept_position(pose):
+                self._stuck = 0
+                self.state = FollowPhase.ALIGN.value
+                return Twist()
         self.state = "recovery"
         if phase < BACK_OFF_CYCLES:
             return Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)

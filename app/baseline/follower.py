@@ -11,7 +11,9 @@ progress along the path (Coulter 1992; Nav2's Regulated Pure Pursuit, without it
    ``kappa = 2 sin(alpha) / L``, at a speed regulated down by the curvature and near the goal.
 4. **Goal rule**: once the *estimated* position is within ``xy_tolerance_m`` of the goal
    (latched, as Nav2's stateful goal checker), it turns in place to the goal's yaw; within
-   ``yaw_tolerance_rad`` the stop is declared.
+   ``yaw_tolerance_rad`` the stop is declared. A robot held short of the goal (the protective
+   field guard will not let it nearer a wall beside the goal) within ``held_short_m`` is taken to
+   be there (``accept_position``), as a goal checker with that tolerance would.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ class FollowerConfig:
     turn_in_place_rad: float = 0.8  # heading error beyond which it turns on the spot
     progress_window_m: float = 1.5  # the nearest path point is looked for this far ahead only
     xy_tolerance_m: float = 0.1  # goal rule, on the estimated pose
+    held_short_m: float = 0.3  # stuck this close (a wall beside the goal in the protective field): taken
     yaw_tolerance_rad: float = math.radians(8.0)
     off_path_m: float = 0.8  # farther than this from the path: replan
 
@@ -69,6 +72,16 @@ class PathFollower:
         self.index = 0
         self.phase = FollowPhase.FOLLOW
         self.off_path = 0.0  # distance from the path at the last call
+        self.held_short: float | None = None  # the estimate's distance when accept_position was called
+
+    def accept_position(self, pose: Pose2D) -> bool:
+        """Stuck near the goal: within ``held_short_m`` the position is taken as reached (the turn
+        to the goal's yaw follows). False when farther."""
+        d = self.distance_to_goal(pose)
+        if self.phase is not FollowPhase.FOLLOW or d > self.cfg.held_short_m:
+            return False
+        self.phase, self.held_short = FollowPhase.ALIGN, d
+        return True
 
     def declare(self) -> None:
         """At the goal position but the turn to its yaw is blocked (a box beside the goal swept by

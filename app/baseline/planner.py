@@ -71,8 +71,10 @@ class PathPlanner:
         if marks is None or not marks.any():
             self.clearance = self.static_clearance
         else:
-            cap = self.cfg.preferred_clearance_m
-            self.clearance = np.minimum(self.static_clearance, distance_transform(marks, self.res, cap))
+            # a mark says "an echo somewhere in this cell": measured from the cell's near side
+            cap = self.cfg.preferred_clearance_m + self.res / 2
+            near = np.maximum(distance_transform(marks, self.res, cap) - self.res / 2, 0.0)
+            self.clearance = np.minimum(self.static_clearance, near)
         self.cell_cost = self._cost(self.clearance)
 
     def _cell(self, p: Point) -> tuple[int, int] | None:
@@ -182,4 +184,4 @@ class ObstacleLayer:
         mj, mi = np.nonzero(marks)
         mx, my = self.map.x0 + mi * self.res, self.map.y0 + mj * self.res
         d = np.hypot(points[:, 0][:, None] - mx[None, :], points[:, 1][:, None] - my[None, :])
-        return bool((d < clearance_m).any())
+        return bool((d - self.res / 2 < clearance_m).any())  # from the cell's near side, as the planner
