@@ -71,6 +71,10 @@ DEMO_MAP: Final = Path(__file__).resolve().parent / "demo_maps" / "warehouse-4"
 ACCEPTED, REJECTED, CRASH, HANG = "accepted", "rejected", "crash", "hang"
 
 
+class CorpusError(RuntimeError):
+    """A valid input of the corpus was not accepted: the corpus (or the code) is broken."""
+
+
 class PropertyViolation(Exception):
     """The target returned, but what it returned (or the error it raised) breaks its contract."""
 
@@ -1441,7 +1445,7 @@ def check_corpus(target: Target) -> None:
     for inp in target.corpus():
         outcome, _, _, error = run_one(target, inp)
         if outcome != ACCEPTED:
-            raise RuntimeError(f"fuzz corpus of {target.name}: {inp.how!r} is {outcome}: {error!r}")
+            raise CorpusError(f"fuzz corpus of {target.name}: {inp.how!r} is {outcome}: {error!r}")
 
 
 def _save(out_dir: Path, target: str, seed: int, index: int, inp: FuzzInput, error: BaseException) -> str:
@@ -1624,17 +1628,24 @@ def run_fuzz(
     results = {name: TargetResult(name) for name in counts}
     try:
         if jobs <= 1:
-            saved: dict[str, int] = {}
-            for name, n in counts.items():
-                target = TARGET_TYPES[name](Path(tempfile.mkdtemp(prefix=f"{name}-", dir=workroot)))
-                try:
-                    check_corpus(target)
+            # Every target is built (its corpus read) and checked before the first input runs: a
+            # broken corpus fails in seconds, and files edited during a long run change nothing.
+            targets: dict[str, Target] = {}
+            try:
+                for name in counts:
+                    targets[name] = TARGET_TYPES[name](
+                        Path(tempfile.mkdtemp(prefix=f"{name}-", dir=workroot))
+                    )
+                    check_corpus(targets[name])
+                saved: dict[str, int] = {}
+                for name, n in counts.items():
                     for lo in range(start, start + n, CHUNK * 20):
                         hi = min(start + n, lo + CHUNK * 20)
-                        results[name].merge(run_range(target, seed, lo, hi, out_dir, saved))
+                        results[name].merge(run_range(targets[name], seed, lo, hi, out_dir, saved))
                         if progress:
                             progress(_progress_line(results[name], n))
-                finally:
+            finally:
+                for target in targets.values():
                     target.close()
             return results
         for name in counts:  # the corpus is checked once, here, before the workers start
@@ -1741,6 +1752,7 @@ __all__ = [
     "HANG_CPU_S",
     "SHARES",
     "TARGETS",
+    "CorpusError",
     "FuzzInput",
     "PropertyViolation",
     "Raw",
@@ -1751,8 +1763,8 @@ __all__ = [
     "dump_toml",
     "format_table",
     "left_in_flight",
-    "mutate_bytes",
     "mini_map",
+    "mutate_bytes",
     "mutate_tree",
     "replay",
     "run_fuzz",

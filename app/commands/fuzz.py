@@ -43,7 +43,8 @@ def _native_stderr_to(log: Path) -> Iterator[int]:
 
 
 def _cmd_fuzz(args: argparse.Namespace) -> int:
-    from app.fuzz import TARGETS, format_table, left_in_flight, run_fuzz, split_inputs
+    from app.cli import CliError
+    from app.fuzz import TARGETS, CorpusError, format_table, left_in_flight, run_fuzz, split_inputs
     from app.log import setup_logging
 
     # The control server logs every refused request at info: millions of lines would drown the table.
@@ -68,9 +69,12 @@ def _cmd_fuzz(args: argparse.Namespace) -> int:
         def progress(line: str) -> None:
             os.write(terminal, f"  {line}\n".encode())
 
-        results = run_fuzz(
-            counts, seed=args.seed, start=args.start, out_dir=out, jobs=args.jobs, progress=progress
-        )
+        try:
+            results = run_fuzz(
+                counts, seed=args.seed, start=args.start, out_dir=out, jobs=args.jobs, progress=progress
+            )
+        except CorpusError as exc:
+            raise CliError(str(exc)) from None
     wall = time.perf_counter() - t0
     sys.stdout.write(format_table(results) + "\n")
     sys.stdout.write(f"wall time {wall:.1f} s\n")
