@@ -52,7 +52,6 @@ STUCK_TURN = 0.05  # rad/s
 STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
-ENTRY_BEHIND_M = 0.5  # vantage points must lie this far ahead of the entry doorway's plane
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
 VANTAGES = 3  # search: full scans from this many more places before the search is exhausted
 VANTAGE_STEP_M = 3.0  # ... each at most this far from the last
@@ -145,8 +144,6 @@ class ControlLoop:
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
         self._entry: tuple[float, float] | None = None
-        self._entry_yaw = 0.0
-        self._transit_reached = False
         self._goal_streak = 0
         self._now = 0.0
         self._open_heading = 0.0  # avoidance's last open heading (rad, left positive)
@@ -183,8 +180,7 @@ class ControlLoop:
         return feats
 
     def _reset_policy(self, target: Target, now: float) -> None:
-        # through a doorway by any of the reached rules (door passed, the paper's, RoomNet's)
-        came_through = self._target_kind == "transit" and self._transit_reached
+        came_through = self._target_kind == "transit" and self.tracker.reached_at is not None
         self._target_id = target.id
         self._target_kind = target.kind
         self.tracker.reset()
@@ -200,10 +196,7 @@ class ControlLoop:
         self._in_next = 0
         self._vantage = None
         self._looked = []
-        self._transit_reached = False
-        pose = self.odometry.pose
-        self._entry = (pose.x, pose.y) if came_through else None
-        self._entry_yaw = pose.yaw  # the way into the room: the room lies ahead of the doorway
+        self._entry = (self.odometry.pose.x, self.odometry.pose.y) if came_through else None
 
     def _new_vantage(self, now: float) -> bool:
         """A full scan in place found nothing: look from elsewhere in the room (up to
@@ -225,8 +218,6 @@ class ControlLoop:
                 continue
             x, y = pose.to_odom(d * math.cos(h), d * math.sin(h))
             probe = Opening(x, y, 0.0, 0.0, 0.0)
-            if self._entry is not None and self._behind_entry(x, y):
-                continue  # back out through the doorway it came by (seen or not as an opening)
             if any(through(pose, probe, o) for o in self.openings.openings):
                 continue  # out through a doorway (the one it came by, too): not this room
             score = min(math.hypot(x - lx, y - ly) for lx, ly in self._looked)
@@ -239,15 +230,6 @@ class ControlLoop:
         log.info("search_vantage", x=round(best[0], 2), y=round(best[1], 2), looked=len(self._looked))
         return True
 
-    def _behind_entry(self, x: float, y: float) -> bool:
-        """(x, y) lies behind the doorway the robot entered this room by (within ENTRY_BEHIND_M of
-        its plane, or past it): the way back out, even when the scan never saw that doorway as an
-        opening (the robot stood in it when the room began)."""
-        assert self._entry is not None
-        ex, ey = self._entry
-        ahead = (x - ex) * math.cos(self._entry_yaw) + (y - ey) * math.sin(self._entry_yaw)
-        return ahead < ENTRY_BEHIND_M
-
     def _arrived(self, target: Target, estimate: RoomEstimate | None) -> bool:
         """The plan's next room, seen steadily by RoomNet (not in a doorway): the transit is behind
         the robot whichever way it came (a doorway the scan missed, a push through the door)."""
@@ -255,11 +237,8 @@ class ControlLoop:
         dst = target.edge.dst if target.kind == "transit" and target.edge is not None else None
         # Only while passing a doorway it committed to: standing before a doorway, the camera sees
         # the next room through it and RoomNet says so (not a transit view: it was not trained there).
-        # ... and past the doorway's plane: standing before it, looking through, RoomNet already
-        # says "next room" (the demo stood 1 m short of storage->packing and called it passed)
         steady = (
             self._passing is not None
-            and self._passing.along > 0.0
             and estimate is not None
             and estimate.room_name == dst
             and float(estimate.belief.max()) >= nav.belief_min
@@ -365,14 +344,7 @@ class ControlLoop:
             # (past the doorway's plane: RoomNet sees the next room from inside the doorway already)
             reached = self._passed or (paper_reached and in_next and self._passing.along > 0.3)
         else:
-            # Not through a doorway: the paper's rule fires on any score that peaked and fell (a
-            # transit glimpsed through a door from across the room, then turned away from), so it
-            # counts only with RoomNet already in the room the edge leads to (the demo declared
-            # storage->packing reached in storage at m_s 0.000 and searched storage for the goal).
-            dst = target.edge.dst if target.edge is not None else None
-            reached = paper_reached and estimate is not None and estimate.room_name == dst
-        if target.kind == "transit" and reached:
-            self._transit_reached = True
+            reached = paper_reached
         if target.kind == "goal":
             # The image-only rule (score, scale ratio, bearing) holds on its own: a view that close to
             # the picture is taken from close to where it was. Homing gets the robot there, and
