@@ -133,6 +133,9 @@ class SafetyConfig:
     zone_hysteresis_m: float = 0.05  # commands are limited this much short of the stop zone
     turn_margin_m: float = 0.1  # turning radius = footprint circumscribed radius + this
     max_reverse_m_s: float = 0.1  # the scanner cannot see behind: reversing is limited to this
+    # the stop path in a process of its own (app/stop_relay.py: scanner port -> quick-stop RPDOs on
+    # its own CAN socket, out of this process's GIL); real s300 + cia402 backends only
+    stop_relay: bool = False
     footprint: FootprintConfig = field(default_factory=FootprintConfig)
 
 
@@ -204,7 +207,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "camera.backend": ("realsense", "playback", "sim"),
     "lidar.backend": ("s300", "sim"),
     "drive.backend": ("cia402", "sim"),
-    "drive.interface": ("socketcan", "virtual", "pcan", "kvaser", "slcan", "socketcand"),
+    "drive.interface": ("socketcan", "virtual", "pcan", "kvaser", "slcan", "socketcand", "roomnav_unix"),
     "matching.detector": ("orb", "sift"),
     "safety.stop_action": ("quick_stop", "stop"),
 }

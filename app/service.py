@@ -30,7 +30,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +80,7 @@ class Hardware:
     lidar: Lidar
     kinematics: DiffDrive
     rig: Any = None  # hal.sim.rig.SimRig in the simulator
+    relay: Any = None  # app.stop_relay.StopRelay where safety.stop_relay is on
 
     def stop_drives(self) -> None:
         try:
@@ -109,12 +110,15 @@ class Hardware:
                 log.error("close_failed", error=f"{type(exc).__name__}: {exc}")
         if self.rig is not None:
             self.rig.close()
+        if self.relay is not None:
+            self.relay.close()  # after the drives are stopped and closed: its stop would be a fault
 
 
 def open_hardware(cfg: Config) -> Hardware:
     """The configured devices (or a real-time SimRig's), the interlock started and enabling."""
     context: dict[str, Any] = {}
     rig: Any = None
+    relay: Any = None
     opened: list[Any] = []
     try:
         if cfg.camera.backend == "sim":
@@ -136,9 +140,26 @@ def open_hardware(cfg: Config) -> Hardware:
         # The first frame first: a camera (or the simulator's renderer) can take a second to start,
         # and the drives' heartbeat supervision must not see that as silence.
         camera.read(timeout=max(cfg.camera.timeout_s, 2.0))
-        drive = open_drive(cfg.drive, **context)
+        drive_cfg, lidar_cfg = cfg.drive, cfg.lidar
+        if cfg.safety.stop_relay and lidar_cfg.backend == "s300" and drive_cfg.backend == "cia402":
+            # The stop path out of this process's GIL (app/stop_relay.py): the relay owns the
+            # scanner port and forwards its bytes to the reader here.
+            from app.stop_relay import StopRelay
+
+            relay = StopRelay(
+                lidar_cfg.port,
+                interface=drive_cfg.interface,
+                channel=drive_cfg.channel,
+                nodes=(drive_cfg.left_node, drive_cfg.right_node),
+                silence_s=cfg.safety.silence_timeout_s,
+                baudrate=lidar_cfg.baudrate,
+            )
+            log.info("stop_relay_started", scanner=lidar_cfg.port, priority=relay.priority)
+            lidar_cfg = replace(lidar_cfg, port=relay.reader_path)
+            drive_cfg = replace(drive_cfg, external_quick_stop=True)
+        drive = open_drive(drive_cfg, **context)
         opened.append(drive)
-        lidar = open_lidar(cfg.lidar, **context)
+        lidar = open_lidar(lidar_cfg, **context)
         opened.append(lidar)
         if rig is not None:
             rig.start()
@@ -149,8 +170,10 @@ def open_hardware(cfg: Config) -> Hardware:
             dev.close()
         if rig is not None:
             rig.close()
+        if relay is not None:
+            relay.close()
         raise
-    hw = Hardware(interlock, camera, lidar, kin, rig)
+    hw = Hardware(interlock, camera, lidar, kin, rig, relay)
     interlock.start()
     interlock.enable()
     return hw

@@ -66,6 +66,8 @@ TWO_PI = 2.0 * math.pi
 PROFILE_VELOCITY_MODE = 3  # 0x6060 value for profile velocity (pv)
 BOOT_TIMEOUT_SDO_FACTOR = 4.0  # boot-up after NMT reset communication: within 4 SDO time-outs
 TPDO_INHIBIT_100US = 100  # 10 ms: at most 100 feedback frames/s per drive on a 500 kbit/s bus
+# where a quick stop sent by another station (DriveConfig.external_quick_stop) leaves a drive
+_EXTERNAL_STOP_STATES = (DrivePowerState.QUICK_STOP_ACTIVE, DrivePowerState.SWITCH_ON_DISABLED)
 RPDO_FRAME = struct.Struct("<Hi")  # controlword u16, target velocity i32
 TPDO_FRAME = struct.Struct("<Hi")  # statusword u16, velocity actual i32
 I32_MIN, I32_MAX = -(2**31), 2**31 - 1
@@ -507,6 +509,7 @@ class _Drive:
             and previous is DrivePowerState.OPERATION_ENABLED
             and state not in (DrivePowerState.OPERATION_ENABLED, *_FAULT_STATES, DrivePowerState.SILENT)
             and not self.latched
+            and not (cfg.external_quick_stop and state in _EXTERNAL_STOP_STATES)
         ):
             because = f" after EMCY 0x{rx.emcy_code:04X} {emcy_text(rx.emcy_code)}" if rx.emcy_code else ""
             self.latched = f"dropped out of operation enabled on its own ({state.value}){because}"

@@ -61,3 +61,7 @@ class DriveConfig:
     heartbeat_timeout_s: float = 0.35  # a drive silent for this long is a fault
     feedback_timeout_s: float = 0.25  # no velocity TPDO for this long is a fault
     sdo_timeout_s: float = 0.5
+    # Another station may quick-stop the drives (the safety stop relay, app/stop_relay.py): a drive
+    # found in quick stop (or switched off after one) was stopped, not faulted; the interlock,
+    # which sees the same telegram, re-enables it after its hold time.
+    external_quick_stop: bool = False

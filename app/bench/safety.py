@@ -15,8 +15,9 @@ The real drivers, as on the robot, threads and all:
 Per event, with the robot moving (the last RPDO of both drives carries a non-zero velocity), one
 telegram with a protective-field intrusion is written: all but its last 16 bytes, 1 ms later the
 rest. Latency = bus timestamp of the first RPDO1 after that with target velocity 0 or controlword
-quick stop (0x02), read by a second bus handle, minus ``time.time()`` right after the last byte
-was written. Both clocks are ``time.time()`` (python-can's virtual bus stamps frames at send).
+quick stop (0x02), read by a second bus handle, minus ``time.time()`` just before the last byte
+is written (after it, a stop relay at a higher priority may already have answered). Both
+clocks are ``time.time()`` (python-can's virtual bus stamps frames at send).
 Then clear telegrams every 40 ms until the interlock releases (``hold_s``) and the wheels turn
 again. The pty carries bytes at once: the 22 ms a telegram takes on the 500 kBd wire come before
 the last byte on the robot, and are not part of this number.
@@ -54,6 +55,7 @@ from hal.types import Twist
 SPEED_M_S = 0.2
 STOP_WINDOW_S = 0.25  # a stop frame later than this after the telegram counts as missed
 TAIL_BYTES = 16
+SETTLE_S = 0.02
 _channels = itertools.count()
 
 _HOG = """
@@ -103,11 +105,11 @@ class _Frames(can.Listener):
             return all(self.moving.values())
 
     def first_stop_after(self, t: float) -> float | None:
+        """The earliest stamp, not the first to arrive: frames from two senders (the stop relay and
+        the control process) reach this listener over two connections, in either order."""
         with self.lock:
-            for stamp, _, cw, vel in self.rpdos:
-                if stamp >= t and (vel == 0 or cw == CW_QUICK_STOP):
-                    return stamp
-        return None
+            stamps = [s for s, _, cw, vel in self.rpdos if s >= t and (vel == 0 or cw == CW_QUICK_STOP)]
+        return min(stamps, default=None)
 
     def forget_before(self, t: float) -> None:
         with self.lock:
@@ -153,8 +155,10 @@ while True:
             data = encode_telegram(near, protective=ahead, scan_number=scan)
             write(data[:-tail])
             time.sleep(0.001)  # the reader holds a partial telegram, as it would off the wire
-            write(data[-tail:])
+            # stamped just before the last byte goes out: a reader at a higher priority (the stop
+            # relay) wakes on that write and may send its stop before this process runs again
             last = time.time()
+            write(data[-tail:])
         elif cmd == "s":
             paused = True
         elif cmd == "r":
@@ -328,10 +332,22 @@ class SafetyBench:
     no stop frame came within ``STOP_WINDOW_S`` (resp. the silence time-out + that).
     """
 
-    def __init__(self, safety: SafetyConfig | None = None, *, cycle_s: float = 0.02, seed: int = 0) -> None:
+    def __init__(
+        self,
+        safety: SafetyConfig | None = None,
+        *,
+        cycle_s: float = 0.02,
+        seed: int = 0,
+        relay: bool = False,
+    ) -> None:
         self.safety = safety or replace(SafetyConfig(), hold_s=0.06)
+        # With the stop relay (app.stop_relay) the bus must reach another process: the
+        # roomnav_unix double of a SocketCAN bus (hal/unixcan.py) instead of python-can's virtual.
+        self.relay = relay
         self.drive_cfg = DriveConfig(
-            interface="virtual", channel=f"roomnav-bench-safety-{os.getpid()}-{next(_channels)}"
+            interface="roomnav_unix" if relay else "virtual",
+            channel=f"roomnav-bench-safety-{os.getpid()}-{next(_channels)}",
+            external_quick_stop=relay,
         )
         kin = DiffDrive.from_config(self.drive_cfg)
         self._wheels = kin.to_wheels(Twist(SPEED_M_S, 0.0))
@@ -348,10 +364,12 @@ class SafetyBench:
 
     def _open(self, kin: DiffDrive) -> None:
         stack = self._stack
-        emulators = stack.enter_context(DriveEmulatorPair.from_config(self.drive_cfg))
+        emulators = stack.enter_context(
+            DriveEmulatorPair.from_config(self.drive_cfg, interface=self.drive_cfg.interface)
+        )
         emulators.start_realtime(period_s=0.001)
         self.frames = _Frames((self.drive_cfg.left_node, self.drive_cfg.right_node))
-        sniffer = can.Bus(interface="virtual", channel=self.drive_cfg.channel)
+        sniffer = can.Bus(interface=self.drive_cfg.interface, channel=self.drive_cfg.channel)
         stack.callback(sniffer.shutdown)
         notifier = can.Notifier(sniffer, [self.frames], timeout=0.05)
         stack.callback(notifier.stop, 1.0)
@@ -359,6 +377,18 @@ class SafetyBench:
         stack.callback(os.close, master)
         self.scanner = _Scanner(master)
         stack.callback(self.scanner.close)  # after the interlock: no silence stop at the end
+        if self.relay:
+            from app.stop_relay import StopRelay
+
+            stop_relay = StopRelay(
+                path,
+                interface=self.drive_cfg.interface,
+                channel=self.drive_cfg.channel,
+                nodes=(self.drive_cfg.left_node, self.drive_cfg.right_node),
+                silence_s=self.safety.silence_timeout_s,
+            )
+            stack.callback(stop_relay.close)  # runs after the interlock's close: no stop at the end
+            path = stop_relay.reader_path
         drive = open_cia402(self.drive_cfg)
         try:
             reader = S300Reader(path, timeout_s=self.safety.silence_timeout_s)
@@ -415,6 +445,7 @@ class SafetyBench:
 
     def _stop_after(self, t_end: float, window_s: float) -> float | None:
         _wait(lambda: self.frames.first_stop_after(t_end) is not None, window_s, 0.001)
+        time.sleep(SETTLE_S)  # an earlier-stamped frame from the other sender may still be on its way
         stamp = self.frames.first_stop_after(t_end)
         return None if stamp is None else (stamp - t_end) * 1e3
 
@@ -438,11 +469,13 @@ def run_latency(
     cycle_s: float = 0.02,
     safety: SafetyConfig | None = None,
     seed: int = 0,
+    relay: bool = False,
 ) -> LatencyResult:
     """Stop latency over ``events`` protective intrusions; see the module docstring."""
     latencies: list[float] = []
     missed = 0
-    with SafetyBench(safety, cycle_s=cycle_s, seed=seed) as bench, _load(load, hogs) as load_name:
+    bench_ = SafetyBench(safety, cycle_s=cycle_s, seed=seed, relay=relay)
+    with bench_ as bench, _load(load, hogs) as load_name:
         for _ in range(events):
             ms = bench.intrusion()
             if ms is None:
@@ -458,12 +491,14 @@ def main(cfg: Config, quick: bool = False) -> str:
     safety = replace(cfg.safety, hold_s=0.06)  # a short hold: more events per second, same stop path
     cores = os.cpu_count() or 2
     rows = []
-    for name, load, hogs in (
-        ("idle", False, 0),
-        ("perception loop", True, 0),
-        ("perception + hogs", True, cores),
+    for name, load, hogs, relay in (
+        ("idle", False, 0, False),
+        ("perception loop", True, 0, False),
+        ("perception loop, stop relay", True, 0, True),
+        ("perception + hogs", True, cores, False),
+        ("perception + hogs, stop relay", True, cores, True),
     ):
-        result = run_latency(events, load=load, hogs=hogs, safety=safety)
+        result = run_latency(events, load=load, hogs=hogs, safety=safety, relay=relay)
         seconds = [ms / 1e3 for ms in result.latencies_ms]
         worst = max(result.latencies_ms, default=float("nan"))
         note = f"n={len(seconds)} missed={result.missed} p99={result.p99:.2f} max={worst:.2f} ms"
