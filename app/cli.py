@@ -148,6 +148,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "app.commands.sim",
     "app.commands.service",
     "app.commands.fuzz",
+    "app.commands.soak",
 )
 
 
