@@ -134,6 +134,7 @@ def relay_main(argv: Sequence[str] | None = None) -> int:
             wait = max(0.0, min(0.05, last_scan + silence_s - now)) if not silent else 0.05
             ready, _, _ = select.select([fd], [], [], wait)
             now = time.monotonic()
+            woke = time.time()
             if os.getppid() != parent:
                 return 0  # the control process is gone; its successor starts a new relay
             data = b""
@@ -150,7 +151,7 @@ def relay_main(argv: Sequence[str] | None = None) -> int:
                         if armed:
                             status = f"scanner status 0x{scan.status:04X}"
                             why = "protective field" if scan.status_ok else status
-                            stop(why, scan=scan.scan_number)
+                            stop(why, scan=scan.scan_number, woke=woke)
                         armed = False
                     else:
                         armed = True
