@@ -33,6 +33,7 @@ from app.baseline.particles import FilterConfig, Localiser, PoseEstimate
 from app.baseline.planner import ObstacleLayer, PathPlanner, PlannerConfig
 from app.config import Config
 from app.log import get_logger
+from app.mission import DRIVE_FAULT_RESET_S
 from app.odometry import WheelOdometry
 from app.safety import SafetyInterlock
 from hal.diffdrive import DiffDrive
@@ -53,6 +54,7 @@ BASELINE_STATE_COLOURS: dict[str, tuple[int, int, int]] = {
     "fault": (220, 0, 0),
 }
 LOOK_AHEAD_M = 3.0  # the obstacle layer is checked against this much of the path ahead
+MAX_COSTMAP_CLEARS = 5  # "no path" clears the obstacle layer at most this often, then the mission fails
 REPLAN_MIN_S = 1.0  # at most one replan a second for obstacles (Nav2 replans at 1 Hz)
 STUCK_SPEED = 0.02  # m/s: slower than this counts as standing (as app.mission)
 STUCK_TURN = 0.05  # rad/s
@@ -119,10 +121,12 @@ class BaselineLoop:
         self.state = "follow_path"
         self.reason = ""
         self.replans = 0
+        self.costmap_clears = 0
         self.declared = False
         self._twist = Twist()
         self._stuck = 0
         self._align_blocked = 0
+        self._fault_reset_at: float | None = None
         self._started = False
 
     def start(self, initial_pose: Pose2D) -> None:
@@ -138,6 +142,16 @@ class BaselineLoop:
         self._planned_at = now
         self.planner.set_obstacles(self.obstacles.marks)
         path = self.planner.plan((pose.x, pose.y), (self.goal.x, self.goal.y))
+        while path is None and self.obstacles.marks.any() and self.costmap_clears < MAX_COSTMAP_CLEARS:
+            # Nav2's recovery for a planner that finds no way: clear the obstacle layer and plan on
+            # the map again (marks smeared by a few centimetres of localisation error close a gap
+            # the robot fits through); what is really in the way is marked again as it comes in view
+            self.costmap_clears += 1
+            log.info("baseline_clear_obstacles", marks=int(self.obstacles.marks.sum()), x=round(pose.x, 2),
+                     y=round(pose.y, 2))
+            self.obstacles.clear()
+            self.planner.set_obstacles(None)
+            path = self.planner.plan((pose.x, pose.y), (self.goal.x, self.goal.y))
         if path is None:
             self.state, self.reason = "failed", f"no path from ({pose.x:.2f}, {pose.y:.2f}) to the goal"
             return False
@@ -175,7 +189,16 @@ class BaselineLoop:
     def _navigate(self, pose: Pose2D, now: float, fault: str) -> Twist:
         if fault:
             self.state, self.reason = "fault", f"drive fault: {fault}"
+            # as app.mission's simulated missions: a CiA-402 fault reset a moment after the fault
+            # appears and again while it lasts; the interlock re-enables the drives once it is clear
+            if self._fault_reset_at is None:
+                self._fault_reset_at = now + DRIVE_FAULT_RESET_S
+            elif now >= self._fault_reset_at - 1e-6:
+                self._fault_reset_at = now + DRIVE_FAULT_RESET_S
+                log.info("drive_fault_reset", fault=fault, t=round(now, 2))
+                self.drive.fault_reset()
             return Twist()
+        self._fault_reset_at = None
         if self.state == "fault":
             self.state, self.reason = "follow_path", "drive fault cleared"
         if self.follower is None and not self._plan(pose, "start", now):
@@ -228,7 +251,9 @@ class BaselineLoop:
         ey = pose.y + s * pts[:, 0] + c * pts[:, 1]
         self.obstacles.update(pose.transform(fp.scanner_x_m, 0.0), ex, ey)
         ahead = self.follower.ahead(LOOK_AHEAD_M)
-        clearance = self.baseline.planner.inflation_m - self.obstacles.res
+        path = self.follower.points
+        start, goal = (float(path[0, 0]), float(path[0, 1])), (self.goal.x, self.goal.y)
+        clearance = self.planner.required_clearance(ahead, start, goal)  # what the plan was made with
         if now - self._planned_at >= REPLAN_MIN_S and self.obstacles.blocks(ahead, clearance):
             self._plan(pose, "unmapped obstacle on the path", now)
 

@@ -125,6 +125,8 @@ def run_baseline_mission(
             last = (p.x, p.y)
             if report.state != state:
                 result.transitions.append((rig.now(), state or "idle", report.state, "", report.reason))
+                if report.state == "fault":
+                    result.faults.append((report.now, report.reason))
                 state = report.state
             if on_cycle is not None:
                 on_cycle(report)

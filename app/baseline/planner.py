@@ -34,8 +34,8 @@ Point = tuple[float, float]
 @dataclass(frozen=True, slots=True)
 class PlannerConfig:
     # least clearance of a path cell: the protective field reaches 0.43 m to each side (guard margin
-    # included) and the footprint turning in place sweeps 0.39 m; 4 cm more for steering error
-    inflation_m: float = 0.47
+    # included) and the footprint turning in place sweeps 0.39 m; 3 cm more for steering error
+    inflation_m: float = 0.46
     end_clearance_m: float = 0.35  # within ``end_radius_m`` of the start and goal this much will do
     end_radius_m: float = 0.6
     preferred_clearance_m: float = 1.0  # closer than this a metre costs up to 1 + cost_scale metres
@@ -67,14 +67,17 @@ class PathPlanner:
         return out
 
     def set_obstacles(self, marks: np.ndarray | None) -> None:
-        """Plan around these marked cells (the obstacle layer's) as well as the map's obstacles."""
+        """Plan around these marked cells (the obstacle layer's, on the map's grid) as well as the
+        map's obstacles."""
         if marks is None or not marks.any():
             self.clearance = self.static_clearance
         else:
-            # a mark says "an echo somewhere in this cell": measured from the cell's near side
-            cap = self.cfg.preferred_clearance_m + self.res / 2
-            near = np.maximum(distance_transform(marks, self.res, cap) - self.res / 2, 0.0)
-            self.clearance = np.minimum(self.static_clearance, near)
+            # a mark says "an echo somewhere in this cell": distances from the cell's near side
+            res = self.map.res
+            cap = self.cfg.preferred_clearance_m + res / 2
+            near = np.maximum(distance_transform(marks, res, cap) - res / 2, 0.0)
+            k = self.cfg.stride
+            self.clearance = np.minimum(self.static_clearance, near[::k, ::k])
         self.cell_cost = self._cost(self.clearance)
 
     def _cell(self, p: Point) -> tuple[int, int] | None:
@@ -85,6 +88,15 @@ class PathPlanner:
 
     def _point(self, cell: tuple[int, int]) -> Point:
         return self.map.x0 + cell[1] * self.res, self.map.y0 + cell[0] * self.res
+
+    def required_clearance(self, points: np.ndarray, start: Point, goal: Point) -> np.ndarray:
+        """The clearance ``plan`` demanded of each of ``points`` on a path from start to goal."""
+        c = self.cfg
+        near = np.zeros(points.shape[0], dtype=bool)
+        for px, py in (start, goal):
+            near |= np.hypot(points[:, 0] - px, points[:, 1] - py) <= c.end_radius_m
+        out: np.ndarray = np.where(near, c.end_clearance_m, c.inflation_m)
+        return out
 
     def allowed(self, start: Point, goal: Point) -> np.ndarray:
         c = self.cfg
@@ -134,25 +146,31 @@ class PathPlanner:
 
 
 class ObstacleLayer:
-    """Unmapped obstacles on the planner's grid, marked from scan endpoints; see the module docstring.
+    """Unmapped obstacles on the map's grid, marked from scan endpoints; see the module docstring.
 
-    A cell becomes an obstacle once ``hits`` scans have put an unmapped echo in it (one stray
-    echo, or a moment of poor localisation, marks nothing). Marks are kept for the mission: the
-    changed scenes are static, and raytrace clearing on a 10 cm grid also clears the faces of
-    boxes that beams graze on their way to the wall behind (measured: the planner then routed
-    back through a gap it had seen to be blocked).
+    The grid is the map's (5 cm), not the planner's: a 10 cm mark may stand 5 cm in front of the
+    face it saw, and with the inflation the protective field needs, that closed gaps of 1.05 m
+    that the robot passes (measured). A cell becomes an obstacle once ``hits`` scans have put an
+    unmapped echo in it (one stray echo, or a moment of poor localisation, marks nothing). Marks
+    are kept for the mission: the changed scenes are static, and raytrace clearing also clears
+    the faces of boxes that beams graze on their way to the wall behind (measured: the planner
+    then routed back through a gap it had seen to be blocked).
     """
 
     def __init__(
-        self, planner: PathPlanner, *, unmapped_m: float = 0.15, range_m: float = 4.0, hits: int = 2
+        self, planner: PathPlanner, *, unmapped_m: float = 0.15, range_m: float = 2.5, hits: int = 2
     ) -> None:
         self.planner = planner
         self.map = planner.map
-        self.res = planner.res
-        self.counts: npt.NDArray[np.int32] = np.zeros(planner.static_clearance.shape, dtype=np.int32)
+        self.res = planner.map.res
+        self.counts: npt.NDArray[np.int32] = np.zeros(planner.map.shape, dtype=np.int32)
         self.unmapped_m = unmapped_m
         self.range_m = range_m
         self.hits = hits
+
+    def clear(self) -> None:
+        """Forget every mark (Nav2's clear-costmap recovery)."""
+        self.counts[:] = 0
 
     @property
     def marks(self) -> npt.NDArray[np.bool_]:
@@ -176,12 +194,15 @@ class ObstacleLayer:
             cells = np.unique(j * self.counts.shape[1] + i)
             self.counts.flat[cells] += 1
 
-    def blocks(self, points: np.ndarray, clearance_m: float) -> bool:
-        """Some of ``points`` (path points, (n, 2)) within ``clearance_m`` of a marked cell."""
+    def blocks(self, points: np.ndarray, clearance_m: float | np.ndarray) -> bool:
+        """Some of ``points`` (path points, (n, 2)) nearer a marked cell than ``clearance_m`` (one
+        value, or one per point)."""
         marks = self.marks
         if not marks.any() or points.shape[0] == 0:
             return False
         mj, mi = np.nonzero(marks)
         mx, my = self.map.x0 + mi * self.res, self.map.y0 + mj * self.res
         d = np.hypot(points[:, 0][:, None] - mx[None, :], points[:, 1][:, None] - my[None, :])
-        return bool((d - self.res / 2 < clearance_m).any())  # from the cell's near side, as the planner
+        need = np.broadcast_to(np.asarray(clearance_m, dtype=np.float64), (points.shape[0],))
+        # from the cell's near side, as the planner measures it
+        return bool((d - self.res / 2 < need[:, None] - 1e-9).any())
