@@ -250,6 +250,7 @@ class SoakResult:
     # loop.tick wall time per cycle: an array of doubles, not a list of float objects, so the soak's
     # own bookkeeping adds no heap blocks (and 8 bytes a cycle) to what it measures
     cycle_ms: array.array[float] = field(default_factory=lambda: array.array("d"))
+    miss_cpu_ms: list[float] = field(default_factory=list)  # the tick's own CPU time, per miss
     first_cycle_ms: float = math.nan  # the warm-up cycle before the soak's clock starts (not judged)
     collisions: int = 0
     interlock_stops: int = 0
@@ -407,6 +408,7 @@ def run_soak(
                 loop.request_goal(goal)
                 m_t0, m_w0 = rig.now(), time.monotonic()
                 end = "time limit"  # or the soak's end
+                cancelled = False
                 while True:
                     now = rig.now()
                     if now - t0 >= next_sample:
@@ -417,17 +419,20 @@ def run_soak(
                             f"{result.watchdog_misses:>4} {s.rss_mb:>7.1f} {s.heap_blocks:>9} "
                             f"{s.threads_py:>6} {s.threads_os:>6} {s.fds:>4}")
                         next_sample += sample_every_s
-                    c0 = time.monotonic()
+                    c0, cpu0 = time.monotonic(), time.thread_time()
                     report = loop.tick(now)
                     cycle = time.monotonic() - c0
+                    cpu = time.thread_time() - cpu0
                     result.cycles += 1
                     result.cycle_ms.append(cycle * 1e3)
                     # Service._healthy: in time, and the safety thread (none in lock-step) not dead
                     dead = interlock.status(rig.now()).reason.startswith("safety thread")
                     if cycle > stall_s or dead:
                         result.watchdog_misses += 1
-                        say(f"  watchdog miss at {now - t0:.1f} s: cycle {cycle * 1e3:.0f} ms"
-                            + (", safety thread dead" if dead else ""))
+                        # the CPU the tick itself used tells its own work from a starved process
+                        result.miss_cpu_ms.append(cpu * 1e3)
+                        say(f"  watchdog miss at {now - t0:.1f} s: cycle {cycle * 1e3:.0f} ms wall, "
+                            f"{cpu * 1e3:.0f} ms CPU" + (", safety thread dead" if dead else ""))
                     elif cycle > stall_s / 2:
                         result.slow_cycles += 1
                     if recorder is not None:
@@ -442,6 +447,10 @@ def run_soak(
                         if room != label:
                             recorder.write_label(now, room or "", "sim")
                             label = room
+                    # Step before any end of the mission: the next goal's first tick must see time
+                    # advance (the policy's trackers refuse a repeated timestamp).
+                    for _ in range(steps):
+                        rig.step()
                     status = loop.navigator.status
                     if status.declared_stop:
                         end = "goal_reached"
@@ -450,10 +459,12 @@ def run_soak(
                         end = "stopped"
                         break
                     if now - m_t0 >= mission_limit_s or now - t0 >= total_s or halted():
-                        loop.request("cancel")  # the next goal starts from idle: init_rotate
-                        break
-                    for _ in range(steps):
-                        rig.step()
+                        if cancelled:
+                            break
+                        # One more cycle to take the cancel: a cancel and a goal in the same cycle is a
+                        # cancel (the navigator drops the goal), and the next goal starts from idle.
+                        loop.request("cancel")
+                        cancelled = True
                 dist = math.hypot(rig.pose.x - view.pose.x, rig.pose.y - view.pose.y)
                 outcome = MissionOutcome(
                     index, here or "?", view.room, end, end == "goal_reached" and dist <= 0.5, dist,
@@ -507,12 +518,15 @@ def summary(result: SoakResult, stall_s: float) -> str:
         f"watchdog misses: {result.watchdog_misses} (tick > {stall_s:g} s or safety thread dead); "
         f"cycles over {stall_s / 2:g} s: {result.slow_cycles}; warm-up cycle before the start "
         f"{result.first_cycle_ms:.0f} ms (not judged)",
+        f"  misses whose tick used more than {stall_s:g} s of CPU itself (not a starved process): "
+        f"{sum(c > stall_s * 1e3 for c in result.miss_cpu_ms)}; CPU ms per miss max "
+        f"{max(result.miss_cpu_ms, default=0.0):.0f}",
         f"collisions {result.collisions}, interlock stops {result.interlock_stops}",
     ]
     if result.samples:
         a, b = result.samples[0], result.samples[-1]
         lines.append(f"RSS {a.rss_mb:.1f} -> {b.rss_mb:.1f} MB, "
-                     f"heap blocks {a.heap_blocks} -> {b.heap_blocks}"
+                     f"heap blocks {a.heap_blocks} -> {b.heap_blocks}, "
                      f"threads {a.threads_os} -> {b.threads_os} (python {a.threads_py} -> {b.threads_py}), "
                      f"fds {a.fds} -> {b.fds}")
     v = result.verdict
