@@ -260,8 +260,10 @@ def test_baseline_mission_is_deterministic() -> None:
 def test_eval_missions_runs_both_methods_on_the_same_episode(tmp_path: Path) -> None:
     from app.cli import main
 
+    # 60 s simulated: the baseline's episode (office -> packing) takes 28 s; roomnav's is cut short,
+    # the test is about the evaluation, not about roomnav reaching its goal
     rc = main(["eval", "missions", "--world", "warehouse-4", "--variants", "base", "--episodes", "1",
-               "--jobs", "1", "--methods", "roomnav,amcl", "--out", str(tmp_path)])
+               "--jobs", "1", "--methods", "roomnav,amcl", "--max-time", "60", "--out", str(tmp_path)])
     assert rc == 0
     report = json.loads((tmp_path / "missions-warehouse-4.json").read_text())
     episodes = report["episodes"]
@@ -270,7 +272,7 @@ def test_eval_missions_runs_both_methods_on_the_same_episode(tmp_path: Path) -> 
     assert roomnav["start"] == amcl["start"] and roomnav["goal"] == amcl["goal"]  # the same pair
     assert [(r["method"], r["variant"]) for r in report["summary"]] == [("roomnav", "base"), ("amcl", "base")]
     assert math.isnan(report["summary"][0]["loc_error_median_m"])
-    assert report["summary"][1]["loc_error_median_m"] < 0.1
+    assert report["summary"][1]["success"] == 1.0 and report["summary"][1]["loc_error_median_m"] < 0.1
     md = (tmp_path / "missions-warehouse-4.md").read_text()
     assert "| roomnav | base | 1 |" in md and "| amcl | base | 1 |" in md and "localisation error" in md
     assert (tmp_path / "missions-warehouse-4-base.png").is_file()
