@@ -58,7 +58,7 @@ import numpy as np
 
 TARGETS: Final = ("s300", "control", "map", "config")
 # How `--target all --inputs N` splits N: by the measured rates (docs/reliability.md), so that the
-# slow map loader still gets a meaningful share in a run of a few minutes.
+# slow loaders still get a meaningful share (10^6 inputs: 46 minutes on the shared 2-core machine).
 SHARES: Final[Mapping[str, float]] = {"s300": 0.4, "control": 0.3, "config": 0.2, "map": 0.1}
 HANG_CPU_S: Final = 1.0  # an input that costs more CPU than this is a hang (CPU: robust to a loaded machine)
 ABORT_S: Final = 10.0  # an input still running after this much wall time is stopped and counted as a hang
