@@ -205,6 +205,8 @@ class BaselineLoop:
             return Twist()
         assert self.follower is not None
         self._observe(self.lidar.latest(), pose, now)
+        if self.state == "failed":  # the replan for an obstacle found no way
+            return Twist()
         off = self.follower.off_path
         off_path = self.follower.phase is FollowPhase.FOLLOW and off > self.baseline.follower.off_path_m
         if off_path and not self._plan(pose, f"{off:.2f} m off the path", now):
