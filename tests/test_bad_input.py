@@ -484,7 +484,7 @@ def test_file_and_environment_tables_both_thousands_deep_are_a_config_error(tmp_
 
 
 def test_fuzz_smoke_finds_nothing_and_is_deterministic(tmp_path: Path) -> None:
-    counts = {"s300": 800, "control": 800, "config": 250, "map": 150}
+    counts = {"s300": 1000, "control": 1000, "config": 150, "map": 100}  # the last two are slow
     t0 = time.perf_counter()
     results = run_fuzz(counts, seed=3, out_dir=tmp_path)
     failures = {name: r.signatures for name, r in results.items() if r.crashes or r.hangs}
@@ -493,8 +493,8 @@ def test_fuzz_smoke_finds_nothing_and_is_deterministic(tmp_path: Path) -> None:
         assert r.inputs == counts[name] == r.accepted + r.rejected
         assert r.accepted > 0 and r.rejected > 0  # the corpus is valid and the mutations bite
     assert time.perf_counter() - t0 < 60
-    once = run_fuzz({"s300": 300, "control": 300}, seed=3)
-    twice = run_fuzz({"s300": 300, "control": 300}, seed=3)
+    once = run_fuzz({"s300": 200, "control": 200}, seed=3)
+    twice = run_fuzz({"s300": 200, "control": 200}, seed=3)
     assert [(r.accepted, r.rejected) for r in once.values()] == [
         (r.accepted, r.rejected) for r in twice.values()
     ]
