@@ -1688,11 +1688,13 @@ def replay(record_path: str | os.PathLike[str]) -> str:
     record = json.loads(path.read_text(encoding="utf-8"))
     inp = FuzzInput(path.with_suffix(".bin").read_bytes(), record["meta"], record.get("how", ""))
     workroot = Path(_workroot())
-    target = TARGET_TYPES[record["target"]](workroot / record["target"])
-    try:
+    target: Target | None = None
+    try:  # building the target may raise too (a loader bug hit by the corpus): the folder still goes
+        target = TARGET_TYPES[record["target"]](workroot / record["target"])
         return target.execute(inp)
     finally:
-        target.close()
+        if target is not None:
+            target.close()
         shutil.rmtree(workroot, ignore_errors=True)
 
 
