@@ -1588,6 +1588,12 @@ _WORKER: dict[str, Any] = {}
 def _worker_run(args: tuple[str, int, int, int, str | None, str]) -> TargetResult:
     name, seed, start, stop, out, workroot = args
     targets: dict[str, Target] = _WORKER.setdefault("targets", {})
+    if not targets:
+        from app.log import setup_logging
+
+        # A spawned worker starts with structlog's default (print to stdout): the control server's
+        # line per refused request would flood the terminal.
+        setup_logging("error", "json")
     if name not in targets:
         workdir = Path(tempfile.mkdtemp(prefix=f"{name}-", dir=workroot))
         targets[name] = TARGET_TYPES[name](workdir)
