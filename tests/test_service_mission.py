@@ -26,9 +26,10 @@ MISSION_TIMEOUT_S = 600.0  # real time; the lock-step demo mission needs a few s
 @pytest.mark.slow
 @pytest.mark.skipif(
     os.environ.get("ROOMNAV_REALTIME_TESTS") != "1",
-    reason="real time on the 2-core machine: with other work running, control ticks pass the emulated "
-    "drives' 0.35 s RPDO deadline (EMCY 0x8250) and the service gives up after its retries (seen "
-    "2026-12-14 06:01); run with ROOMNAV_REALTIME_TESTS=1 on an idle machine",
+    reason="real time on the 2-core machine: with other work running the real-time simulator's "
+    "scanner reader misses its 80 ms silence limit and the interlock faults (seen 2026-12-17 at load 2.5: "
+    "five 'scanner silent' faults, each restarting init_rotate); passed in 267 s on an idle machine "
+    "after the rig's camera fix; run with ROOMNAV_REALTIME_TESTS=1 on an idle machine",
 )
 def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
     listener = NotifyListener(tmp_path / "notify.sock")
