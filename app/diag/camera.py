@@ -123,6 +123,10 @@ class RigCamera:
         self._rig = SimRig(SIM_WORLD)
         try:
             self._camera = self._rig.open_camera(cfg)
+            # The first render builds the GL context and uploads the scene (0.5-1.3 s on a loaded
+            # 2-core machine): done here, so --duration measures the stream, not that start-up
+            # (a 0.6 s window saw "fewer than 2 frames" and failed fps).
+            self._camera.read()
         except BaseException:
             self._rig.close()
             raise
