@@ -174,6 +174,9 @@ class ServiceConfig:
     retry_backoff_max_s: float = 10.0  # ... up to this
     max_request_bytes: int = 4194304  # a control request line longer than this is refused
     request_timeout_s: float = 5.0  # a client that sends no complete request within this is dropped
+    # Python's default 5 ms is paid again at every GIL hand-back: a scan crossing reader, parser
+    # and interlock waited tens of ms behind the busy control loop (docs/service.md, "Threads").
+    gil_switch_interval_s: float = 0.001  # how long a thread may hold the GIL while another waits (<= 0.01)
 
 
 @dataclass(frozen=True, slots=True)
@@ -309,6 +312,7 @@ POSITIVE: frozenset[str] = frozenset(
         "service.retry_backoff_max_s",
         "service.max_request_bytes",
         "service.request_timeout_s",
+        "service.gil_switch_interval_s",
     }
 )
 NODE_IDS: frozenset[str] = frozenset({"drive.left_node", "drive.right_node"})
@@ -468,6 +472,11 @@ def _check_service_keys(cfg: Config) -> None:
         raise ConfigError(f"service.socket_mode = {s.socket_mode!r}: others may not use the socket (0..0770)")
     if s.retries < 0:
         raise ConfigError("service.retries must not be negative")
+    if s.gil_switch_interval_s > 0.01:
+        raise ConfigError(
+            f"service.gil_switch_interval_s = {s.gil_switch_interval_s:g} s: at most 0.01 s (Python's "
+            "default is 0.005 s; a longer one delays the safety thread behind the control loop)"
+        )
     if not s.control_socket:
         raise ConfigError("service.control_socket must be set (a path; the service opens no TCP port)")
     sim = [k for k in ("camera", "lidar", "drive") if getattr(cfg, k).backend == "sim"]

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -264,6 +265,7 @@ class Service:
         from app.perception import PerceptionError
         from app.topomap import MapError, load_map
 
+        sys.setswitchinterval(self.cfg.service.gil_switch_interval_s)  # see ServiceConfig
         map_dir = resolve_map_dir(self.cfg.service.map_dir)
         try:
             self.topomap = load_map(map_dir)
@@ -478,6 +480,7 @@ class Service:
         nav = loop.navigator.status.as_dict()
         safety = hw.interlock.status()
         wheels = hw.interlock.state()
+        scanner = hw.lidar.stats.extra
         belief = loop.perception.room_belief.belief
         faults = [f for f in (wheels.fault,) if f]
         if safety.reason and safety.state.value == "stopped":
@@ -495,6 +498,8 @@ class Service:
                 "reason": safety.reason,
                 "stops": safety.stops,
                 "last_scan_age_s": safety.last_scan_age_s,
+                "scan_max_gap_ms": scanner.get("max_gap_ms"),
+                "late_scans": scanner.get("late_scans"),
                 "speed_limit_m_s": None if math.isinf(safety.speed_limit_m_s) else safety.speed_limit_m_s,
             },
             "drives": {

@@ -586,6 +586,9 @@ class S300Reader:
         self._closed = False
         self._dropped = 0
         self._timeouts = 0
+        self._last_delivery: float | None = None
+        self._max_gap_s = 0.0
+        self._late = 0
         self._io_errors = 0
         self._thread: threading.Thread | None = None
         if threaded:
@@ -641,6 +644,14 @@ class S300Reader:
                     self._dropped += 1
                 self._queue.append(scan)
             self._latest = scans[-1]
+            # The longest wait between two deliveries, and how many came later than 1.5 scan
+            # periods: a technician's first look at a scanner link that stutters (diag, status).
+            if self._last_delivery is not None:
+                gap = now - self._last_delivery
+                self._max_gap_s = max(self._max_gap_s, gap)
+                if gap > 1.5 * SCAN_PERIOD_S:
+                    self._late += 1
+            self._last_delivery = now
             self._cond.notify_all()
 
     def _fail(self, exc: BaseException) -> None:
@@ -688,7 +699,12 @@ class S300Reader:
         with self._cond:
             p = self._parser.stats
             extra = p.counters()
-            extra.update(dropped=float(self._dropped), io_errors=float(self._io_errors))
+            extra.update(
+                dropped=float(self._dropped),
+                io_errors=float(self._io_errors),
+                max_gap_ms=round(self._max_gap_s * 1e3, 1),
+                late_scans=float(self._late),
+            )
             return DeviceStats(
                 samples=p.telegrams_ok,
                 errors=p.rejected + self._io_errors,

@@ -470,18 +470,27 @@ def run_latency(
     safety: SafetyConfig | None = None,
     seed: int = 0,
     relay: bool = False,
+    switch_interval_s: float | None = None,
 ) -> LatencyResult:
-    """Stop latency over ``events`` protective intrusions; see the module docstring."""
+    """Stop latency over ``events`` protective intrusions; see the module docstring.
+    ``switch_interval_s``: the GIL switch interval to measure under (the service sets
+    ``service.gil_switch_interval_s``); None keeps this process's."""
     latencies: list[float] = []
     missed = 0
-    bench_ = SafetyBench(safety, cycle_s=cycle_s, seed=seed, relay=relay)
-    with bench_ as bench, _load(load, hogs) as load_name:
-        for _ in range(events):
-            ms = bench.intrusion()
-            if ms is None:
-                missed += 1
-            else:
-                latencies.append(ms)
+    before = sys.getswitchinterval()
+    if switch_interval_s is not None:
+        sys.setswitchinterval(switch_interval_s)
+    try:
+        bench_ = SafetyBench(safety, cycle_s=cycle_s, seed=seed, relay=relay)
+        with bench_ as bench, _load(load, hogs) as load_name:
+            for _ in range(events):
+                ms = bench.intrusion()
+                if ms is None:
+                    missed += 1
+                else:
+                    latencies.append(ms)
+    finally:
+        sys.setswitchinterval(before)
     return LatencyResult(latencies, missed, events, load_name)
 
 
@@ -491,14 +500,19 @@ def main(cfg: Config, quick: bool = False) -> str:
     safety = replace(cfg.safety, hold_s=0.06)  # a short hold: more events per second, same stop path
     cores = os.cpu_count() or 2
     rows = []
-    for name, load, hogs, relay in (
-        ("idle", False, 0, False),
-        ("perception loop", True, 0, False),
-        ("perception loop, stop relay", True, 0, True),
-        ("perception + hogs", True, cores, False),
-        ("perception + hogs, stop relay", True, cores, True),
+    service = cfg.service.gil_switch_interval_s  # what `roomnav run` sets
+    default = 0.005  # Python's own: the baseline row, same process
+    for name, load, hogs, relay, switch in (
+        ("idle", False, 0, False, service),
+        ("perception loop, Python's 5 ms GIL switch (baseline)", True, 0, False, default),
+        (f"perception loop, the service's {service * 1e3:g} ms GIL switch", True, 0, False, service),
+        ("perception loop, stop relay", True, 0, True, service),
+        ("perception + hogs", True, cores, False, service),
+        ("perception + hogs, stop relay", True, cores, True, service),
     ):
-        result = run_latency(events, load=load, hogs=hogs, safety=safety, relay=relay)
+        result = run_latency(
+            events, load=load, hogs=hogs, safety=safety, relay=relay, switch_interval_s=switch
+        )
         seconds = [ms / 1e3 for ms in result.latencies_ms]
         worst = max(result.latencies_ms, default=float("nan"))
         note = f"n={len(seconds)} missed={result.missed} p99={result.p99:.2f} max={worst:.2f} ms"

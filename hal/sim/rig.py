@@ -53,6 +53,7 @@ class SimCamera:
         self._rig = rig
         self._size = (cfg.width, cfg.height)
         self._depth = cfg.depth
+        self._view = rig.sim.new_view_data()
         self._stats = DeviceStats()
         self._closed = False
         self.dropout = False  # fault injection: no frames while set (a camera that stopped sending)
@@ -77,8 +78,10 @@ class SimCamera:
         if self.frozen is not None:
             self._stats.samples += 1
             return self.frozen
-        with self._rig.lock:
-            frame = self._rig.sim.render(self._size, depth=self._depth)
+        sim = self._rig.sim
+        with self._rig.lock:  # microseconds: the render below runs beside the stepping thread
+            shot = sim.exposure()
+        frame = sim.render_exposure(shot, self._view, self._size, depth=self._depth)
         self._stats.samples += 1
         return frame
 
@@ -105,7 +108,7 @@ class SimRig:
         drive_cfg = drive or DriveConfig()
         self.lidar_cfg = lidar or LidarConfig()
         self.realtime = realtime
-        self.lock = threading.RLock()  # one physics step, one render at a time
+        self.lock = threading.RLock()  # one physics step (or teleport, or camera exposure) at a time
         channel = f"roomnav-sim-{os.getpid()}-{next(_channels)}"
         self.drive_cfg = replace(drive_cfg, backend="cia402", interface="virtual", channel=channel)
         # The real-time thread paces itself *outside* the rig lock (see _run): a clock that slept

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ctypes.util
 import os
+from dataclasses import dataclass
 
 if "MUJOCO_GL" not in os.environ:  # before mujoco picks its GL backend: Mesa EGL, else OSMesa
     os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
@@ -27,13 +28,23 @@ import numpy as np
 
 from hal.sim.clock import Clock, LockStepClock
 from hal.sim.geometry import Pose2D
-from hal.sim.render import LidarCaster, SceneRenderer, intrinsics_for
+from hal.sim.render import LidarCaster, RenderedImage, SceneRenderer, intrinsics_for
 from hal.sim.robot import RobotParams, SimRobot, WheelOdometry
 from hal.sim.scene import CameraSpec, LidarSpec, SimScene, build_scene
 from hal.sim.world import World, load_world
 from hal.types import Frame, HalOpenError, Intrinsics
 
 DEFAULT_DT = 0.02  # 50 Hz: finer than the 10 Hz control loop, the 25 Hz scanner, the 30 Hz camera
+
+
+@dataclass(frozen=True)
+class Exposure:
+    """What one camera frame shows and when: see ``Simulator.exposure``."""
+
+    pose: Pose2D
+    timestamp: float
+    sim_time: float
+    frame_number: int
 
 
 class Simulator:
@@ -138,16 +149,37 @@ class Simulator:
     def render(self, size: tuple[int, int] = (320, 240), depth: bool = False) -> Frame:
         """The robot camera's view now, as a Frame (colour RGB, optional z-depth in metres)."""
         image = self._get_renderer().render(self._data, size, depth)
-        frame = Frame(
-            timestamp=self.clock.now(),
-            frame_number=self.frame_number,
+        return self._frame(self.exposure(), image, size)
+
+    def exposure(self) -> Exposure:
+        """The moment a frame shows (pose, stamps, number), taken in microseconds: a real-time rig
+        takes it under its lock and renders it with ``render_exposure`` outside, so that a render
+        (10-30 ms, more on a loaded machine) never holds the physics and the scanner back."""
+        shot = Exposure(self.robot.pose, self.clock.now(), self.clock.sim_time, self.frame_number)
+        self.frame_number += 1
+        return shot
+
+    def new_view_data(self) -> mujoco.MjData:
+        """Scene state of one's own for ``render_exposure`` (the model is shared, read-only)."""
+        return mujoco.MjData(self.scene.model)
+
+    def render_exposure(
+        self, shot: Exposure, data: mujoco.MjData, size: tuple[int, int] = (320, 240), depth: bool = False
+    ) -> Frame:
+        """Render ``shot`` into ``data`` (from ``new_view_data``); safe beside ``step`` and ``scan``
+        on another thread, since neither touches ``data``."""
+        self.scene.set_robot_pose(data, shot.pose)
+        return self._frame(shot, self._get_renderer().render(data, size, depth), size)
+
+    def _frame(self, shot: Exposure, image: RenderedImage, size: tuple[int, int]) -> Frame:
+        return Frame(
+            timestamp=shot.timestamp,
+            frame_number=shot.frame_number,
             color=image.color,
             intrinsics=self.intrinsics(size),
             depth=image.depth,
-            device_timestamp_ms=self.clock.sim_time * 1000.0,
+            device_timestamp_ms=shot.sim_time * 1000.0,
         )
-        self.frame_number += 1
-        return frame
 
     def render_at(self, pose: Pose2D, size: tuple[int, int] = (320, 240), depth: bool = False) -> Frame:
         """The camera view from another pose (contact sheets, datasets); the robot stays put."""
