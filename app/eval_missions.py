@@ -12,6 +12,13 @@ the shortest collision-free path (grid Dijkstra at the robot's clearance) by the
 
 Episodes run in worker processes (``--jobs``, one per core): each builds its own simulator and
 onnxruntime session, so results do not depend on the number of workers.
+
+``--faults SPEC`` (``app.faults``: ``name[@t][:duration],...``) injects the same faults into every
+episode of every method, t in simulated seconds after the episode's start; the faults' random
+draws (which CAN frames are lost) are seeded by the episode's seed, so a run repeats and the
+methods meet the same draws on the same pair. ``app.faults.FaultWatch`` follows each episode and
+the report counts, per row, the faults injected, reported by the robot, stopped for, and moving
+again after (``fault_counts``).
 """
 
 from __future__ import annotations
@@ -26,9 +33,12 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from app.faults import FaultRecord
 
 __all__ = ["Episode", "EpisodeResult", "plan_episodes", "register_action", "run_episode", "shortest_path_m"]
 
@@ -71,6 +81,10 @@ class EpisodeResult:
     trajectory: list[tuple[float, float, float, str]] = field(default_factory=list)
     loc_error_median_m: float = math.nan  # amcl: |estimate - true position|, median over the cycles
     loc_error_max_m: float = math.nan  # ... and the largest
+    # --faults: what the robot did about each fault of the spec (FaultWatch: not injected when the
+    # episode ended first), and each time the method's state machine entered "fault" (t, reason)
+    faults: list[FaultRecord] = field(default_factory=list)
+    fault_states: list[tuple[float, str]] = field(default_factory=list)
 
 
 def shortest_path_m(world: Any, start: tuple[float, float], goal: tuple[float, float]) -> float:
@@ -153,10 +167,13 @@ def _goal_view(ep: Episode, map_dir: Path, cfg: Any) -> tuple[Any, np.ndarray]:
     return view.pose, view.image
 
 
-def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float) -> EpisodeResult:
-    """One episode, in this process (a worker)."""
+def run_episode(
+    ep: Episode, map_dir: str, config: str | None, max_time_s: float, faults: str | None = None
+) -> EpisodeResult:
+    """One episode, in this process (a worker); ``faults`` a ``--faults`` spec (checked already)."""
     from app.baseline.mission import run_baseline_mission
     from app.config import load_config
+    from app.faults import FaultWatch
     from app.log import setup_logging
     from app.mission import MissionResult, run_sim_mission
     from hal.sim.geometry import Pose2D
@@ -167,6 +184,10 @@ def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float
     md = Path(map_dir)
     site = md / "roomnav.toml"
     cfg = load_config(Path(config) if config else (site if site.is_file() else None))
+    # a fresh watch per episode; its events start and end the faults, its probe reads the wheels
+    watch = FaultWatch(faults) if faults else None
+    events = watch.events(seed=ep.seed) if watch is not None else []
+    probe = watch.probe if watch is not None else None
     try:
         goal_pose, image = _goal_view(ep, md, cfg)
         world = load_world(ep.world)
@@ -179,14 +200,14 @@ def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float
             # the same goal view as roomnav's, given as the pose it was taken from
             res = run_baseline_mission(
                 cfg, world=ep.world, variant=variant, start=Pose2D(*ep.start), goal_pose=goal_pose,
-                max_time_s=max_time_s, seed=ep.seed,
+                max_time_s=max_time_s, seed=ep.seed, events=events, probe=probe,
             )
             loc = (res.loc_error_median_m, res.loc_error_max_m)
         elif ep.method == "roomnav":
             res = run_sim_mission(
                 cfg, md, world=ep.world, variant=variant,
                 start=Pose2D(*ep.start), goal_image=image, goal_pose=(goal_pose.x, goal_pose.y),
-                max_time_s=max_time_s, seed=ep.seed,
+                max_time_s=max_time_s, seed=ep.seed, events=events, probe=probe,
             )
             loc = (math.nan, math.nan)
         else:
@@ -203,14 +224,29 @@ def run_episode(ep: Episode, map_dir: str, config: str | None, max_time_s: float
     return EpisodeResult(ep, res.success, res.declared, res.final_state, res.reason, res.sim_time_s,
                          res.distance_to_goal_m, res.path_length_m, spl, res.collisions, res.interlock_stops,
                          res.replans, time.perf_counter() - t0, p95, trajectory=traj,
-                         loc_error_median_m=loc[0], loc_error_max_m=loc[1])
+                         loc_error_median_m=loc[0], loc_error_max_m=loc[1],
+                         faults=watch.finish(res) if watch is not None else [], fault_states=list(res.faults))
 
 
-def _worker(args: tuple[Episode, str, str | None, float]) -> EpisodeResult:
+def _worker(args: tuple[Episode, str, str | None, float, str | None]) -> EpisodeResult:
     return run_episode(*args)
 
 
-def summarise(results: list[EpisodeResult]) -> list[dict[str, Any]]:
+def fault_counts(records: list[FaultRecord]) -> dict[str, int]:
+    """How many faults were injected, reported by the robot (its state machine entered fault or
+    replanned), stopped for (reported as a fault and the emulated wheels stood), and moving again
+    after (stopped, cleared, a wheel turning again). FaultRecord's rules: a stand or a restart only
+    counts with the fault reported, else it is the policy's, not the fault's."""
+    return {
+        "faults_injected": sum(r.started is not None for r in records),
+        "faults_reported": sum(r.reported is not None for r in records),
+        "faults_stopped": sum(r.faulted and r.stopped is not None for r in records),
+        "faults_moving_again": sum(r.faulted and r.moving is not None for r in records),
+    }
+
+
+def summarise(results: list[EpisodeResult], faults: bool = False) -> list[dict[str, Any]]:
+    """One row per (method, variant); ``faults``: with the fault counts (``--faults``)."""
     rows = []
     for method, variant in dict.fromkeys((r.episode.method, r.episode.variant) for r in results):
         rs = [r for r in results if r.episode.variant == variant and r.episode.method == method]
@@ -232,16 +268,25 @@ def summarise(results: list[EpisodeResult]) -> list[dict[str, Any]]:
             "loc_error_median_m": float(np.median(loc_med)) if loc_med else math.nan,
             "loc_error_max_m": float(max(loc_max)) if loc_max else math.nan,
         })
+        if faults:
+            rows[-1].update(fault_counts([f for r in rs for f in r.faults]))
+            rows[-1]["fault_states"] = sum(len(r.fault_states) for r in rs)
     return rows
 
 
+FAULT_KEYS = ("faults_injected", "faults_reported", "faults_stopped", "faults_moving_again")
+
+
 def table(rows: list[dict[str, Any]]) -> str:
+    faulted = bool(rows) and FAULT_KEYS[0] in rows[0]  # the column only where --faults was given
     head = (
         "| method | variant | episodes | success | SPL | collisions | interlock stops "
         "| time to goal (median, s) | replans | stop error (median, m) "
         "| localisation error (median / max, m) |"
     )
-    lines = [head, "|" + "---|" * 11]
+    if faulted:
+        head += " faults: injected / reported / stopped for / moving again |"
+    lines = [head, "|" + "---|" * (12 if faulted else 11)]
     for r in rows:
         med, top = r.get("loc_error_median_m", math.nan), r.get("loc_error_max_m", math.nan)
         loc = f"{med:.2f} / {top:.2f}" if math.isfinite(med) else "-"  # roomnav has no metric estimate
@@ -249,8 +294,16 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"| {r.get('method', 'roomnav')} | {r['variant']} | {r['episodes']} | "
             f"{100 * r['success']:.0f} % | {r['spl']:.2f} | {r['collisions']} | {r['interlock_stops']} | "
             f"{r['time_to_goal_s']:.0f} | {r['replans']} | {r['final_error_m']:.2f} | {loc} |"
+            + (f" {' / '.join(str(r[k]) for k in FAULT_KEYS)} |" if faulted else "")
         )
     return "\n".join(lines)
+
+
+def _fault_note(r: EpisodeResult) -> str:
+    """The progress line's part about the faults: the counts of ``fault_counts``."""
+    c = fault_counts(r.faults)
+    return (f", faults injected {c['faults_injected']}, reported {c['faults_reported']}, "
+            f"stopped for {c['faults_stopped']}, moving again {c['faults_moving_again']}")
 
 
 def _plots(results: list[EpisodeResult], world: str, out: Path) -> list[Path]:
@@ -288,6 +341,15 @@ def _plots(results: list[EpisodeResult], world: str, out: Path) -> list[Path]:
 def _cmd(args: argparse.Namespace) -> int:
     from app.demo import demo_map_dir
 
+    injected = ""  # the spec as parsed (defaults filled in), for the report
+    if args.faults is not None:
+        from app.cli import CliError
+        from app.faults import FaultSpecError, parse_faults
+
+        try:  # a bad spec ends here, before any episode is planned; as `roomnav demo --faults`
+            injected = ", ".join(str(f) for f in parse_faults(args.faults))
+        except FaultSpecError as exc:
+            raise CliError(f"--faults: {exc}") from None
     map_dir = Path(args.map) if args.map else demo_map_dir(args.world)
     if not (map_dir / "map.json").is_file():
         sys.stderr.write(f"roomnav: no map at {map_dir} (give --map, or ship one for {args.world})\n")
@@ -300,7 +362,7 @@ def _cmd(args: argparse.Namespace) -> int:
         sys.stderr.write(f"roomnav: unknown method {given} (valid: {', '.join(METHODS)})\n")
         return 2
     episodes = plan_episodes(args.world, variants, args.episodes, args.seed, methods)
-    jobs = [(ep, str(map_dir), args.config, args.max_time) for ep in episodes]
+    jobs = [(ep, str(map_dir), args.config, args.max_time, args.faults) for ep in episodes]
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
     with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=get_context("spawn")) as pool:
@@ -314,12 +376,15 @@ def _cmd(args: argparse.Namespace) -> int:
                 f"{r.time_s:.0f} s, stop {r.distance_to_goal_m:.2f} m from the goal, path {r.path_m:.1f} m "
                 f"(shortest {e.shortest_m:.1f}), collisions {r.collisions}, replans {r.replans}"
                 f"{f', localisation error {r.loc_error_max_m:.2f} m max' if e.method == 'amcl' else ''}"
+                f"{_fault_note(r) if injected else ''}"
                 f"{' - ' + (r.error or r.reason) if not r.success else ''}\n"
             )
             sys.stdout.flush()
-    rows = summarise(results)
+    rows = summarise(results, faults=bool(injected))
     text = table(rows)
-    sys.stdout.write("\n" + text + "\n")
+    faults_line = (f"Faults in every episode (name@t:duration, simulated s after the episode's start; "
+                   f"not injected where it ended first): {injected}" if injected else "")
+    sys.stdout.write("\n" + (faults_line + "\n\n" if injected else "") + text + "\n")
     wall = time.perf_counter() - t0
     sys.stdout.write(f"\n{len(results)} episodes in {wall:.0f} s wall ({args.jobs} workers)\n")
     if args.out:
@@ -327,12 +392,15 @@ def _cmd(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         plots = _plots(results, args.world, out)
         (out / f"missions-{args.world}.json").write_text(json.dumps(
-            {"world": args.world, "seed": args.seed, "map": str(map_dir), "summary": rows,
+            {"world": args.world, "seed": args.seed, "map": str(map_dir), "faults": injected or None,
+             "summary": rows,
              "episodes": [{**asdict(r), "trajectory": None} for r in results]}, indent=1, default=str) + "\n")
         md = [f"# Missions: {args.world}", "",
               f"`roomnav eval missions --world {args.world} --variants {args.variants} "
               f"--episodes {args.episodes} --methods {','.join(methods)} "
-              f"--seed {args.seed}`", "", text, ""] + [f"![{p.stem}]({p.name})" for p in plots]
+              f"--seed {args.seed}{f' --faults {args.faults}' if injected else ''}`", ""]
+        md += [faults_line, ""] if injected else []
+        md += [text, ""] + [f"![{p.stem}]({p.name})" for p in plots]
         (out / f"missions-{args.world}.md").write_text("\n".join(md) + "\n")
         sys.stdout.write(f"report: {out / f'missions-{args.world}.md'}\n")
     return 0
@@ -351,4 +419,9 @@ def register_action(actions: argparse._SubParsersAction[argparse.ArgumentParser]
     p.add_argument("--jobs", type=int, default=2, help="worker processes (one per core)")
     p.add_argument("--max-time", type=float, default=400.0, help="simulated seconds per episode")
     p.add_argument("--out", default="reports", help="folder for the Markdown report, JSON and plots")
+    p.add_argument(
+        "--faults", default=None, metavar="SPEC",
+        help="inject faults into every episode: name[@t][:duration],... (t, duration in simulated s "
+             "after the episode's start; `roomnav demo --faults list` lists them)",
+    )
     p.set_defaults(func=_cmd)

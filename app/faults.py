@@ -22,13 +22,13 @@ import math
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from hal.sim.drive_emulator import LinkImpairment
 from hal.sim.geometry import Pose2D
 
 if TYPE_CHECKING:
-    from app.mission import CycleReport, MissionResult
+    from app.mission import MissionResult
     from hal.sim.rig import SimRig
 
 __all__ = [
@@ -46,6 +46,14 @@ Action = Callable[["SimRig"], None]
 Event = tuple[float, Action]
 STOPPED_RAD_S = 0.01  # both emulated wheels slower than this: the robot stands
 MOVING_RAD_S = 0.05  # a wheel faster than this: it moves (again)
+
+
+class Cycle(Protocol):
+    """What ``FaultWatch.probe`` reads of a cycle: its time. roomnav's ``CycleReport`` and the
+    baseline's ``BaselineCycle`` both have it, so one watch follows either method's missions."""
+
+    @property
+    def now(self) -> float: ...
 
 
 class FaultSpecError(ValueError):
@@ -335,7 +343,7 @@ class FaultWatch:
         if self._say is not None and FAULTS[rec.fault.name].end is not None:
             self._say(f"[{now:6.1f} s] FAULT {rec.fault.name} cleared")
 
-    def probe(self, rig: SimRig, report: CycleReport) -> None:
+    def probe(self, rig: SimRig, report: Cycle) -> None:
         """Each cycle: the emulated wheels (ground truth, not what the client believes)."""
         left, right = rig.drives.wheel_speeds()
         speed = max(abs(left), abs(right))

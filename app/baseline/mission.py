@@ -77,11 +77,13 @@ def run_baseline_mission(
     initial_pose: Pose2D | None = None,
     on_cycle: Callable[[BaselineCycle], None] | None = None,
     events: Sequence[tuple[float, Callable[[SimRig], None]]] = (),
+    probe: Callable[[SimRig, BaselineCycle], None] | None = None,
 ) -> BaselineResult:
     """Run one baseline mission: localise on the map of ``world``'s unchanged scene (``occupancy``,
     default the shipped world's), drive from ``start`` in scene ``variant`` to ``goal_pose``.
     ``initial_pose`` overrides the seeded operator guess; ``events`` are (time, action) pairs
-    applied to the rig on the way, as in ``run_sim_mission``."""
+    applied to the rig on the way and ``probe(rig, cycle)`` runs after every cycle, as in
+    ``run_sim_mission`` (``app.faults.FaultWatch`` reads the emulated wheels there)."""
     from hal.sim.rig import SimRig, wait_until
 
     bcfg = baseline or BaselineConfig()
@@ -112,6 +114,12 @@ def run_baseline_mission(
             while pending and rig.now() - t_start >= pending[0][0]:
                 pending.pop(0)[1](rig)
                 last = (rig.pose.x, rig.pose.y)  # a kidnapping is no path driven
+            # a stall asked for on the rig (app.faults' perception_stall) as in run_sim_mission: the
+            # cycle's computation does not return for that long; the world and the drives run on,
+            # nothing is commanded (the drives' RPDO deadline stops them)
+            stall, rig.compute_stall_s = rig.compute_stall_s, 0.0
+            if stall > 0.0:
+                rig.advance(stall)
             report = loop.tick(rig.now())
             result.tick_ms.append(report.timings_ms.get("total", 0.0))
             p = rig.pose
@@ -130,6 +138,8 @@ def run_baseline_mission(
                 state = report.state
             if on_cycle is not None:
                 on_cycle(report)
+            if probe is not None:
+                probe(rig, report)
             if loop.declared or report.state == "failed":
                 break
             for _ in range(steps):
