@@ -37,6 +37,7 @@ from typing import Any
 
 from app.config import Config
 from app.control import ControlError, ControlServer, ProtocolError, Request, decode_image
+from app.gc_pauses import GcPauseLog, freeze_start_up_objects
 from app.goal import Goal, GoalError, goal_from_map_image, resolve_goal
 from app.log import get_logger
 from app.mission import ControlLoop, CycleReport
@@ -276,6 +277,7 @@ class Service:
             self.notifier.send(STATUS=f"failed: {self.last_error}"[:400])
             return EXIT_CONFIG
         self._goal_matcher = FeatureMatcher(self.cfg.matching)
+        freeze_start_up_objects()  # the map and RoomNet; collected now, before any thread runs
         s = self.cfg.service
         try:
             server = ControlServer(
@@ -292,6 +294,7 @@ class Service:
         log.info(
             "service_configured", map=str(map_dir), socket=s.control_socket, rooms=list(self.topomap.rooms)
         )
+        self.gc_pauses = GcPauseLog().install()  # a long collection holds every thread (app.gc_pauses)
         try:
             return self._attempts()
         finally:
@@ -300,7 +303,14 @@ class Service:
             server.close()
             self.notifier.close()
             self.phase = "stopped"
-            log.info("service_stopped", failures=self.failures, last_error=self.last_error)
+            self.gc_pauses.remove()
+            log.info(
+                "service_stopped",
+                failures=self.failures,
+                last_error=self.last_error,
+                gc_longest_ms=round(self.gc_pauses.longest_ms, 1),
+                gc_pauses=self.gc_pauses.pauses,
+            )
 
     def _attempts(self) -> int:
         s = self.cfg.service
@@ -354,6 +364,11 @@ class Service:
             if previous is not None:  # the mission goes on after a recovery (from init_rotate)
                 self.loop.request_goal(previous)
                 log.info("goal_restored", room=previous.room, view=previous.view)
+            # Map features, RoomNet, world and drivers out of the collector's walk: a full
+            # collection over them held the GIL 80 ms, and the interlock stopped for "scanner
+            # silent" (app.gc_pauses). A previous activation's cycles frozen here are never freed:
+            # activations are rare, and reference counting still frees everything else.
+            log.info("gc_frozen", objects=freeze_start_up_objects(collect=False))
             return self._supervise(hw, self.loop)
         except (HalError, ServiceError) as exc:
             log.error("service_error", error=str(exc))

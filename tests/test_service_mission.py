@@ -6,7 +6,6 @@ The configuration is the demo map's site tuning (its roomnav.toml) with the serv
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -24,13 +23,6 @@ MISSION_TIMEOUT_S = 600.0  # real time; the lock-step demo mission needs a few s
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(
-    os.environ.get("ROOMNAV_REALTIME_TESTS") != "1",
-    reason="real time on the 2-core machine: with other work running the real-time simulator's "
-    "scanner reader misses its 80 ms silence limit and the interlock faults (seen 2026-12-17 at load 2.5: "
-    "five 'scanner silent' faults, each restarting init_rotate); passed in 267 s on an idle machine "
-    "after the rig's camera fix; run with ROOMNAV_REALTIME_TESTS=1 on an idle machine",
-)
 def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
     listener = NotifyListener(tmp_path / "notify.sock")
     sock = tmp_path / "control.sock"

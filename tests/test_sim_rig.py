@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +13,9 @@ import pytest
 import hal
 from hal.config import CameraConfig, DriveConfig, LidarConfig
 from hal.diffdrive import DiffDrive
+from hal.sim.geometry import Pose2D
 from hal.sim.rig import SimRig, wait_until
+from hal.sim.scanner_process import START_TIMEOUT_S, PoseBoard
 from hal.sim.world import Box, load_world
 from hal.types import HalOpenError, HalTimeout, Twist
 
@@ -102,7 +107,53 @@ def test_real_time_rig_runs_the_threaded_reader_on_a_pty() -> None:
         lidar = rig.open_lidar()
         assert rig.scanner_path.startswith("/dev/pts/")
         rig.start()
-        scans = [lidar.read(timeout=1.0) for _ in range(3)]
+        first = lidar.read(timeout=START_TIMEOUT_S)  # the scanner process starting
+        scans = [first, *(lidar.read(timeout=1.0) for _ in range(3))]
         rig.check()
         assert [s.scan_number for s in scans] == sorted(s.scan_number for s in scans)
         assert all(len(s.ranges) == 541 for s in scans)
+
+
+def test_the_real_time_scanner_is_a_process_of_its_own_that_follows_the_robot() -> None:
+    with SimRig("warehouse-4", start="dock", realtime=True) as rig:
+        lidar = rig.open_lidar()
+        with pytest.raises(RuntimeError, match="process of its own"):
+            rig.scanner.silence(None)  # no emulator here to inject into: said, not ignored
+        rig.start()
+        proc = rig._scanner_proc
+        assert proc is not None and proc._proc.pid != os.getpid()
+        lidar.read(timeout=START_TIMEOUT_S)
+        lock_step = SimRig("warehouse-4", start="dock")
+        with lock_step:
+            here = lock_step.sim.scan()
+        ahead = lidar.read(timeout=1.0).ranges
+        assert np.abs(ahead - here).max() < 0.05  # the same pose, the same world: the same ranges
+        # Moved 2 m: the scanner process casts from the published pose.
+        rig.teleport(Pose2D(rig.pose.x + 2.0, rig.pose.y, rig.pose.yaw))
+        moved_at = time.monotonic()
+        scan = lidar.read(timeout=1.0)
+        while scan.timestamp < moved_at + 0.1:  # the scans queued before the move
+            scan = lidar.read(timeout=1.0)
+        moved = scan.ranges
+        assert np.abs(moved - here).max() > 0.5
+        # The scanner process gone: check() says so, and the reader hears nothing more.
+        proc._proc.kill()
+        proc._proc.wait(timeout=5.0)
+        with pytest.raises(HalOpenError, match="simulated S300 process exited"):
+            rig.check()
+        with pytest.raises(HalTimeout):
+            for _ in range(5):
+                lidar.read(timeout=0.2)
+    assert proc._proc.poll() is not None
+
+
+def test_the_pose_board_hands_whole_poses_across(tmp_path: Path) -> None:
+    board = PoseBoard(tmp_path / "pose", create=True)
+    other = PoseBoard(tmp_path / "pose")
+    assert other.read() is None  # nothing published yet
+    board.publish(Pose2D(1.5, -2.0, 0.25))
+    assert other.read() == Pose2D(1.5, -2.0, 0.25)
+    board.publish(Pose2D(0.0, 0.0, 0.0))
+    assert other.read() == Pose2D(0.0, 0.0, 0.0)
+    other.close()
+    board.close()

@@ -13,8 +13,14 @@ emulator writes one telegram into an in-process serial pipe that an unthreaded r
 polls. Same seed and commands -> the same bytes on the bus and the serial line, the same
 trajectory and bit-identical frames.
 
-Real time (``realtime=True``, demonstrations): a thread steps the same way at wall-clock pace, the
-scanner writes onto a pty that a threaded reader reads, as on the robot.
+Real time (``realtime=True``, the service and demonstrations): a thread steps the same way at
+wall-clock pace, and the scanner is a process of its own (``hal.sim.scanner_process``), as the
+S300 is a device of its own: every 40 ms of wall time it reads the robot's pose, which the
+stepping thread publishes after each step, casts the rays and writes the telegram onto a pty that
+a threaded reader reads, as on the robot. In this process it shared the GIL with the control loop
+and the renderer, and on a busy 2-core machine two late telegrams in a row were an 80 ms
+"scanner silent" stop that the real scanner never causes. Scanner faults are injected into a
+lock-step rig (``scanner``); the real-time one has no emulator in this process to inject into.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from hal.sim.drive_emulator import DriveEmulatorPair
 from hal.sim.geometry import Pose2D
 from hal.sim.robot import RobotParams
 from hal.sim.s300_emulator import S300Emulator, open_pty
+from hal.sim.scanner_process import ScannerProcess
 from hal.sim.serial_pipe import SerialPipe
 from hal.sim.simulator import DEFAULT_DT, Simulator
 from hal.sim.world import World
@@ -130,10 +137,11 @@ class SimRig:
                 self._loop = SerialPipe(name="sim-s300")
                 self._scanner_port = self._loop
                 self.scanner_path = "sim-s300 (in-process serial pipe)"
-            self.scanner = S300Emulator(
+            # real time: owns the pty master (closes it); the scanner process writes to its copy
+            self._emulator = S300Emulator(
                 self._scanner_port, fields=self.lidar_cfg.fields, seed=seed, clock=self.sim.now
             )
-            self._closers.append(self.scanner)
+            self._closers.append(self._emulator)
         except BaseException:
             self.close()
             raise
@@ -144,6 +152,8 @@ class SimRig:
         # perception step (app.mission consumes it): simulated time passes, nothing is commanded.
         self.compute_stall_s = 0.0
         self._thread: threading.Thread | None = None
+        self._scanner_proc: ScannerProcess | None = None
+        self._seed = seed
         self._stop = threading.Event()
         self._error: BaseException | None = None
         self._closed = False
@@ -189,10 +199,12 @@ class SimRig:
             self.drives.step(t, self.sim.dt)
             left, right = self.drives.wheel_speeds()
             now = self.sim.step(left, right)
-            if scan:
-                self.scanner.emit(self.sim.scan())
+            if self._scanner_proc is not None:
+                self._scanner_proc.publish(self.sim.pose)  # the scanner process casts from it
+            elif scan:
+                self._emulator.emit(self.sim.scan())
             elif now + 1e-9 >= self._next_scan_t:
-                self.scanner.emit(self.sim.scan())
+                self._emulator.emit(self.sim.scan())
                 self._next_scan_t += SCAN_PERIOD_S
             self.steps += 1
             return now
@@ -209,6 +221,12 @@ class SimRig:
         """Real-time mode: step on a thread at wall-clock pace until ``close``."""
         if not self.realtime:
             raise RuntimeError("start() is for a real-time rig; step() a lock-step one")
+        self._scanner_proc = ScannerProcess(
+            self.sim.scene, self._scanner_port, self.lidar_cfg.fields, self._seed
+        )
+        self._closers.insert(0, self._scanner_proc)  # before the emulator closes the pty master
+        self._scanner_proc.publish(self.sim.pose)
+        self._scanner_proc.wait_running()  # scanning before the caller's interlock starts
         self._thread = threading.Thread(target=self._run, name="sim-rig", daemon=True)
         self._thread.start()
 
@@ -229,6 +247,8 @@ class SimRig:
         """Raise what stopped the real-time thread, if anything did."""
         if self._error is not None:
             raise HalIOError(f"simulator stopped: {self._error}") from self._error
+        if self._scanner_proc is not None:
+            self._scanner_proc.check()
 
     @property
     def pose(self) -> Pose2D:
@@ -240,6 +260,18 @@ class SimRig:
     def teleport(self, pose: Pose2D) -> None:
         with self.lock:
             self.sim.teleport(pose)
+            if self._scanner_proc is not None:
+                self._scanner_proc.publish(self.sim.pose)
+
+    @property
+    def scanner(self) -> S300Emulator:
+        """The scanner emulator, for fault injection: a lock-step rig's (see the module docstring)."""
+        if self.realtime:
+            raise RuntimeError(
+                "the real-time rig's scanner is a process of its own (hal.sim.scanner_process): "
+                "inject scanner faults into a lock-step rig"
+            )
+        return self._emulator
 
     # ---------------------------------------------------------------------------- lifecycle
 
