@@ -39,6 +39,7 @@ from typing import IO, Any
 
 import structlog
 
+from hal.child_process import end_child
 from hal.types import HalOpenError
 
 __all__ = ["StopRelay", "relay_main"]
@@ -245,13 +246,7 @@ class StopRelay:
         return self._proc.poll() is None
 
     def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.terminate()
-            try:
-                self._proc.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait()
+        end_child(self._proc)
         thread = getattr(self, "_thread", None)
         if thread is not None:
             thread.join(timeout=2.0)  # it ends at the pipe's end of file

@@ -31,6 +31,7 @@ from typing import Any, cast
 
 import numpy as np
 
+from hal.child_process import end_child
 from hal.config import ScannerFieldConfig
 from hal.sick_s300 import SCAN_PERIOD_S
 from hal.sim.geometry import Pose2D
@@ -127,13 +128,7 @@ class ScannerProcess:
             raise HalOpenError(f"simulated S300 process exited with status {rc}")
 
     def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.terminate()
-            try:
-                self._proc.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait(timeout=2.0)
+        end_child(self._proc)
         self.board.close()
         self._dir.cleanup()
 
