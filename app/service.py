@@ -495,7 +495,6 @@ class Service:
         nav = loop.navigator.status.as_dict()
         safety = hw.interlock.status()
         wheels = hw.interlock.state()
-        scanner = hw.lidar.stats.extra
         belief = loop.perception.room_belief.belief
         faults = [f for f in (wheels.fault,) if f]
         if safety.reason and safety.state.value == "stopped":
@@ -513,8 +512,6 @@ class Service:
                 "reason": safety.reason,
                 "stops": safety.stops,
                 "last_scan_age_s": safety.last_scan_age_s,
-                "scan_max_gap_ms": scanner.get("max_gap_ms"),
-                "late_scans": scanner.get("late_scans"),
                 "speed_limit_m_s": None if math.isinf(safety.speed_limit_m_s) else safety.speed_limit_m_s,
             },
             "drives": {
@@ -537,6 +534,15 @@ class Service:
     def status(self) -> dict[str, Any]:
         with self._lock:
             snap = dict(self._snapshot)
+        hw = self.hw
+        if hw is not None and "interlock" in snap:
+            # the reader's own counters, read when asked rather than copied every control cycle
+            scanner = hw.lidar.stats.extra
+            snap["interlock"] = {
+                **snap["interlock"],
+                "scan_max_gap_ms": scanner.get("max_gap_ms"),
+                "late_scans": scanner.get("late_scans"),
+            }
         now = time.monotonic()
         age = None if self._last_tick is None else now - self._last_tick
         running = self.running.is_set()

@@ -95,6 +95,7 @@ def test_ready_then_watchdog_while_healthy(running: Running) -> None:
     assert st["phase"] == "running" and st["state"] == "idle" and st["goal"] is None
     assert abs(sum(st["room_belief"].values()) - 1.0) < 1e-3 and "packing" in st["room_belief"]
     assert st["interlock"]["state"] in ("clear", "slow", "stopped") and not st["stalled"]
+    assert st["interlock"]["scan_max_gap_ms"] > 0 and st["interlock"]["late_scans"] >= 0  # the reader
     assert st["drives"]["left"]["fault_code"] == "0x0000"
 
 
