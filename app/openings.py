@@ -76,7 +76,9 @@ def find_openings(
     i = 0
     while i < n - 2:
         # a rising edge: beam i is a jamb, beam i+1 sees far beyond it
-        if r[i] <= cfg.max_range_m and r[i + 1] - r[i] >= cfg.see_through_m:
+        # (not the far side of a post or pillar seen through another gap: see _free_standing)
+        if (r[i] <= cfg.max_range_m and r[i + 1] - r[i] >= cfg.see_through_m
+                and not _free_standing(r, xs, ys, i, -1, cfg)):
             found = _far_jamb(r, xs, ys, i, cfg)
             if found is not None:
                 j, opening = found
@@ -121,6 +123,11 @@ def _far_jamb(
     for j in range(i + 2, r.shape[0]):
         if r[j - 1] - r[j] < 0.5 * cfg.see_through_m or r[j] > r[i] + cfg.max_width_m:
             continue  # not a falling edge back onto this wall: still looking through the gap
+        if _free_standing(r, xs, ys, j, +1, cfg):
+            # a post or a pillar in the next room, seen through the gap with the floor behind it
+            # visible on its far side: not a jamb (the demo's storage->packing doorway paired its
+            # near jamb with packing's pillar and the real doorway was never proposed)
+            continue
         q = np.array([xs[j], ys[j]])
         width = float(np.hypot(*(q - p)))
         if width > cfg.max_width_m:
@@ -139,6 +146,27 @@ def _far_jamb(
         return j, Opening(float(c[0]), float(c[1]), float(nrm[0]), float(nrm[1]), width,
                           range_m=float(np.hypot(*c)))
     return None
+
+
+def _free_standing(
+    r: npt.NDArray[np.float64],
+    xs: npt.NDArray[np.float64],
+    ys: npt.NDArray[np.float64],
+    j: int,
+    step: int,
+    cfg: OpeningConfig,
+) -> bool:
+    """The surface at beam j, followed away from the gap (``step`` +1 or -1 beams), ends in a jump
+    to far (something seen past it) within ``min_width_m``: an object standing free in the room
+    behind, where a jamb's wall would go on."""
+    k = j + step
+    while 0 <= k < r.shape[0]:
+        if r[k] - r[k - step] >= cfg.see_through_m:
+            return True
+        if math.hypot(xs[k] - xs[j], ys[k] - ys[j]) >= cfg.min_width_m:
+            return False
+        k += step
+    return False
 
 
 def _to_odom(o: Opening, pose: OdomPose) -> Opening:

@@ -71,6 +71,19 @@ def test_the_doorway_is_found_from_anywhere_in_the_room(pose: tuple[float, float
     assert o.nx == pytest.approx(1.0, abs=0.05)  # pointing out of the room, through the door
 
 
+@pytest.mark.parametrize("pose", [(3.0, 2.6, 0.0), (4.5, 1.2, 0.5), (2.0, 3.5, -0.2)])
+def test_a_pillar_seen_through_the_doorway_is_no_jamb(pose: tuple[float, float, float]) -> None:
+    # A pillar 2 m past the doorway, in view through it: jamb-to-pillar is a doorway-sized gap
+    # with far floor behind it on both sides (warehouse-4's storage->packing door paired its jamb
+    # with packing's pillar, and the real doorway was never proposed).
+    pillar = (8.0, 1.75, 8.35, 2.1)
+    found = find_openings(ray_cast(pose, [*WALLS, pillar]), OdomPose(*pose), FP.scanner_x_m)
+    assert len(found) == 1, found
+    o = found[0]
+    assert math.hypot(o.x - DOOR[0], o.y - DOOR[1]) < 0.15
+    assert o.width == pytest.approx(1.2, abs=0.15)
+
+
 def test_no_opening_in_a_closed_room_or_a_gap_too_narrow_for_the_robot() -> None:
     closed = [*WALLS[:4], (6.0, 0.0, 6.1, 5.0)]
     assert find_openings(ray_cast((2.0, 2.5, 0.0), closed), OdomPose(2.0, 2.5, 0.0), FP.scanner_x_m) == []
