@@ -1,15 +1,14 @@
 """A whole mission in the real-time simulator, driven only through the control socket: `roomnav
-run` with the sim backends, the demo's start (the dock) and a picture of the office (seeded,
-confirmed by the map as the demo's is), sent by `roomnav goal PICTURE`, watched through the
-notify socket's STATUS= lines. The configuration is the demo map's site tuning (its
-roomnav.toml) with the service's sections.
+run` with the sim backends, the demo's start (the dock) and the demo's goal picture (the packing
+room, seeded, confirmed by the map), sent by `roomnav goal PICTURE`, watched through the notify
+socket's STATUS= lines. The configuration is the demo map's site tuning (its roomnav.toml) with
+the service's sections.
 
-Why the office and not the demo's packing room: this test is about the service path (socket,
-notify, real-time drivers and threads); the navigation itself is tested lock-step, where it is
-deterministic. dock -> packing crosses the storage -> packing doorway, which the local policy
-calls passed short of the door (docs/navigation.md); lock-step, the search then fails and a retry
-finds the door, but in real time the search wandered on and the mission ran past 600 s
-(2026-12-17). dock -> office: one doorway, 58.5 s lock-step.
+This test is about the service path (socket, notify, real-time drivers and threads); the
+navigation itself is tested lock-step, where it is deterministic. dock -> storage -> packing: two
+doorways, 93.7 s lock-step. (Until 2026-12-21 the goal was the office: the storage -> packing
+doorway was paired with packing's pillar and called passed short of the door, and in real time the
+search ran past 600 s; app/openings.py's free-standing rule fixed that.)
 """
 
 from __future__ import annotations
@@ -26,12 +25,12 @@ from _service_sim import REPO, START_TIMEOUT_S, NotifyListener, sim_table, start
 from PIL import Image
 
 from app.config import load_config
-from app.demo import DEMO_WORLD, demo_map_dir
+from app.demo import DEMO_GOAL_ROOM, DEMO_GOAL_SEED, DEMO_WORLD, demo_map_dir
 from app.sim_goals import confirmed_goal_view
 
-MISSION_TIMEOUT_S = 300.0  # real time; the same mission lock-step takes 58.5 simulated seconds
-GOAL_ROOM = "office"
-GOAL_SEED = 0
+MISSION_TIMEOUT_S = 300.0  # real time; the same mission lock-step takes 93.7 simulated seconds
+GOAL_ROOM = DEMO_GOAL_ROOM
+GOAL_SEED = DEMO_GOAL_SEED
 
 
 @pytest.mark.slow
