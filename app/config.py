@@ -151,6 +151,8 @@ class NavigatorConfig:
     classify_cycles: int = 5  # classify -> plan after this many consecutive estimates of one room
     classify_timeout_s: float = 20.0  # no room known this long in classify -> lost (init_rotate again)
     replan_cycles: int = 10  # a room off the plan this many consecutive estimates -> replan from it
+    left_room_grace_s: float = 15.0  # the room just left is on the plan this long into the next leg ...
+    left_room_cycles: int = 30  # ... then this many consecutive estimates of it -> replan (a false "reached")
     leg_timeout_s: float = 180.0  # one target not reached in this long (interlock stops excluded) -> lost
     lost_retries: int = 3  # lost this many times with no target reached in between -> stopped
     fault_hold_s: float = 2.0  # every fault must stay clear this long before init_rotate again
@@ -299,6 +301,8 @@ POSITIVE: frozenset[str] = frozenset(
         "navigator.classify_cycles",
         "navigator.classify_timeout_s",
         "navigator.replan_cycles",
+        "navigator.left_room_grace_s",
+        "navigator.left_room_cycles",
         "navigator.leg_timeout_s",
         "navigator.lost_retries",
         "navigator.fault_hold_s",

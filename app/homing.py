@@ -104,7 +104,7 @@ def relative_goal_pose(
         return None
     rot, _ = cv2.Rodrigues(rvec)
     t = np.asarray(tvec, dtype=np.float64).ravel()
-    idx = np.asarray(inliers).ravel()
+    idx = np.asarray(inliers, dtype=np.intp).ravel()
     pts = x3[idx]
     in_goal = pts @ rot.T + t  # the inlier points in the goal camera's frame
     if (in_goal[:, 2] <= cfg.min_depth_m).any():

@@ -53,6 +53,8 @@ STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
+ENTRY_BEHIND_M = 0.5  # search vantage points must lie this far ahead of the entry doorway's plane
+FALSE_EXIT_M = 0.6  # openings this close to one passed without leaving the room are not exits
 VANTAGES = 3  # search: full scans from this many more places before the search is exhausted
 VANTAGE_STEP_M = 3.0  # ... each at most this far from the last
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
@@ -128,6 +130,7 @@ class ControlLoop:
         self._passed = False
         self._frame: Frame | None = None
         self._target_kind = ""
+        self._target_src = ""
         self.matcher = FeatureMatcher(cfg.matching)
         self.navigator = Navigator(topomap, cfg.navigator)
         self.tracker = ScoreTracker(cfg.policy)
@@ -144,6 +147,14 @@ class ControlLoop:
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
         self._entry: tuple[float, float] | None = None
+        self._entry_yaw = 0.0
+        self._transit_reached = False  # the current transit target was reached (by any rule)
+        # The opening the last reached transit was passed through, and the room it led out of; when
+        # the navigator sends the robot out of that room again, it was no exit (a gap between
+        # furniture called passed) and is kept out of the search and the door pass.
+        self._last_pass: tuple[float, float, str] | None = None
+        self._false_exits: list[tuple[float, float]] = []
+        self._false_exits_room = ""
         self._goal_streak = 0
         self._now = 0.0
         self._open_heading = 0.0  # avoidance's last open heading (rad, left positive)
@@ -180,9 +191,15 @@ class ControlLoop:
         return feats
 
     def _reset_policy(self, target: Target, now: float) -> None:
-        came_through = self._target_kind == "transit" and self.tracker.reached_at is not None
+        # through a doorway by any of the reached rules (door passed, the paper's, RoomNet's)
+        came_through = self._target_kind == "transit" and self._transit_reached
+        if came_through and self._passing is not None and self._target_src:
+            o = self._passing.opening
+            self._last_pass = (o.x, o.y, self._target_src)
+        self._remember_false_exit(target)
         self._target_id = target.id
         self._target_kind = target.kind
+        self._target_src = target.edge.src if target.kind == "transit" and target.edge is not None else ""
         self.tracker.reset()
         self.search.reset(now)
         self.goal_rule.reset()
@@ -196,7 +213,22 @@ class ControlLoop:
         self._in_next = 0
         self._vantage = None
         self._looked = []
-        self._entry = (self.odometry.pose.x, self.odometry.pose.y) if came_through else None
+        self._transit_reached = False
+        pose = self.odometry.pose
+        self._entry = (pose.x, pose.y) if came_through else None
+        self._entry_yaw = pose.yaw  # the way into the room: the room lies ahead of the doorway
+
+    def _remember_false_exit(self, target: Target) -> None:
+        """Sent out of the room the last pass led out of (the navigator replanned from it): that
+        opening was no exit. Forgotten once a transit from another room is the target."""
+        src = target.edge.src if target.kind == "transit" and target.edge is not None else ""
+        if target.kind == "transit" and src != self._false_exits_room:
+            self._false_exits, self._false_exits_room = [], src
+        if self._last_pass is not None and target.kind == "transit" and self._last_pass[2] == src:
+            x, y, _ = self._last_pass
+            self._false_exits.append((x, y))
+            self._last_pass = None
+            log.info("false_exit", room=src, x=round(x, 2), y=round(y, 2))
 
     def _new_vantage(self, now: float) -> bool:
         """A full scan in place found nothing: look from elsewhere in the room (up to
@@ -218,6 +250,8 @@ class ControlLoop:
                 continue
             x, y = pose.to_odom(d * math.cos(h), d * math.sin(h))
             probe = Opening(x, y, 0.0, 0.0, 0.0)
+            if self._entry is not None and self._behind_entry(x, y):
+                continue  # back out through the doorway it came by (seen or not as an opening)
             if any(through(pose, probe, o) for o in self.openings.openings):
                 continue  # out through a doorway (the one it came by, too): not this room
             score = min(math.hypot(x - lx, y - ly) for lx, ly in self._looked)
@@ -229,6 +263,15 @@ class ControlLoop:
         self.search.reset(now)
         log.info("search_vantage", x=round(best[0], 2), y=round(best[1], 2), looked=len(self._looked))
         return True
+
+    def _behind_entry(self, x: float, y: float) -> bool:
+        """(x, y) lies behind the doorway the robot entered this room by (within ENTRY_BEHIND_M of
+        its plane, or past it): the way back out, even when the scan never saw that doorway as an
+        opening (the robot stood in it when the room began)."""
+        assert self._entry is not None
+        ex, ey = self._entry
+        ahead = (x - ex) * math.cos(self._entry_yaw) + (y - ey) * math.sin(self._entry_yaw)
+        return ahead < ENTRY_BEHIND_M
 
     def _arrived(self, target: Target, estimate: RoomEstimate | None) -> bool:
         """The plan's next room, seen steadily by RoomNet (not in a doorway): the transit is behind
@@ -259,6 +302,8 @@ class ControlLoop:
         self.openings.add(find_openings(scan, pose, self._scanner_x, self.openings.cfg), pose)
         if self._entry is not None:
             self.openings.reject_near(*self._entry, ENTRY_REJECT_M)
+        for x, y in self._false_exits:
+            self.openings.exclude_near(x, y, FALSE_EXIT_M)
 
     def _home(self, now: float, query: ImageFeatures) -> None:
         """A goal-pose estimate from this frame's depth, when the goal view is matched well enough."""
@@ -335,16 +380,23 @@ class ControlLoop:
             self._passing = None
             self.tracker.reset()  # its "reached" came from the score dips at this doorway
             paper_reached = False
+        reached_by = ""
         if arrived:
-            reached = True  # RoomNet has the robot in the room this edge leads to, steadily
+            reached_by = "RoomNet in the next room"  # steadily, while passing a doorway
         elif self._passing is not None:
             # ... or the paper's rule once RoomNet has the robot in the room the edge leads to
             dst = target.edge.dst if target.edge is not None else None
             in_next = estimate is not None and estimate.room_name == dst
             # (past the doorway's plane: RoomNet sees the next room from inside the doorway already)
-            reached = self._passed or (paper_reached and in_next and self._passing.along > 0.3)
-        else:
-            reached = paper_reached
+            if self._passed:
+                reached_by = f"through opening {self._passing.opening.id}"
+            elif paper_reached and in_next and self._passing.along > 0.3:
+                reached_by = "paper's rule past the doorway"
+        elif paper_reached:
+            reached_by = "paper's rule"
+        reached = bool(reached_by)
+        if target.kind == "transit" and reached:
+            self._transit_reached = True
         if target.kind == "goal":
             # The image-only rule (score, scale ratio, bearing) holds on its own: a view that close to
             # the picture is taken from close to where it was. Homing gets the robot there, and
@@ -352,6 +404,7 @@ class ControlLoop:
             image_rule = self.goal_rule.update(now, match).at_goal
             homed = self._frame is not None and self._frame.depth is not None and self._at_goal(now, match)
             reached = self._streak(homed) or image_rule
+            reached_by = "goal homing" if self._goal_streak >= self.cfg.policy.goal_confirm else "goal view"
         report = TargetReport(
             target.id,
             match.m_s,
@@ -359,6 +412,7 @@ class ControlLoop:
             reached=reached,
             searching=search.action is SearchAction.TURN,
             exhausted=search.action is SearchAction.INIT_ROTATE and not self._new_vantage(now),
+            reached_by=reached_by if reached else "",
         )
         return report, match, (decision, search)
 

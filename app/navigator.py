@@ -87,6 +87,7 @@ class TargetReport:
     reached: bool = False
     searching: bool = False
     exhausted: bool = False
+    reached_by: str = ""  # which rule said reached (logged with the transition)
 
 
 @dataclass(frozen=True, slots=True)
@@ -652,12 +653,15 @@ class Navigator:
         report = self._report()
         if report is None or not report.reached or self._target is None:
             return False
-        return self._because(f"policy: {self._target.name} reached (m_s {report.m_s:.3f})")
+        by = f"{report.reached_by}, " if report.reached_by else ""
+        return self._because(f"policy: {self._target.name} reached ({by}m_s {report.m_s:.3f})")
 
     def off_the_plan(self) -> bool:
         room = self._run_room
         if room is None or self._run_len < self.cfg.replan_cycles or room in self._on_plan_rooms():
             return False
+        if room == self._left_room() and self._run_len < self.cfg.left_room_cycles:
+            return False  # after the grace, longer than a look back through the door: still in it
         where = f"{self._target.name}" if self._target is not None else "the plan"
         return self._because(f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles, off {where}")
 
@@ -717,15 +721,22 @@ class Navigator:
 
     def _on_plan_rooms(self) -> set[str]:
         """Rooms the belief may name without a replan: where the robot seeks from, where the
-        target leads, and the room just left (RoomNet lags the policy's reached rule)."""
+        target leads, and for ``left_room_grace_s`` into the leg the room just left (RoomNet lags
+        the policy's reached rule). Seen steadily after that, the room just left means the
+        "reached" was false (a doorway-like gap called passed): replan from where the robot is."""
         rooms: set[str] = set()
         if self._target is not None:
             rooms.add(self._target.room)
         if self._leg < len(self._plan):
             rooms.add(self._plan[self._leg].dst)
-        if 0 < self._leg <= len(self._plan):
-            rooms.add(self._plan[self._leg - 1].src)
+        left = self._left_room()
+        if left is not None and self._leg_s < self.cfg.left_room_grace_s - _EPS:
+            rooms.add(left)
         return rooms
+
+    def _left_room(self) -> str | None:
+        """The room the last reached transit led out of (None on the first leg)."""
+        return self._plan[self._leg - 1].src if 0 < self._leg <= len(self._plan) else None
 
     # -- outputs
 

@@ -34,6 +34,8 @@ class OpeningConfig:
     merge_m: float = 0.6  # candidates whose centres are this close are the same opening
     approach_m: float = 1.5  # the approach point: this far in front of the opening, room side
     min_sightings: int = 2  # seen in this many scans before it is a candidate
+    wall_check_m: float = 0.5  # the wall beside each jamb is looked at this far from it ...
+    wall_offset_m: float = 0.25  # ... and must lie this close to the jamb-to-jamb line (median)
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +49,7 @@ class Opening:
     width: float
     sightings: int = 1
     rejected: bool = False
+    excluded: bool = False  # passed once without leaving the room: no exit, not even by bearing
     id: int = 0
     range_m: float = 1.0  # distance from the scanner when seen (a nearer sighting weighs more)
     weight: float = 0.0  # sum of the sightings' weights
@@ -143,9 +146,32 @@ def _far_jamb(
         depth = (xs[i + 1 : j] - p[0]) * nrm[0] + (ys[i + 1 : j] - p[1]) * nrm[1]
         if depth.min() < -0.1 or float(np.median(depth)) < cfg.see_through_m:
             return None
+        if not (_in_wall_line(xs, ys, i, -1, p, nrm, cfg) and _in_wall_line(xs, ys, j, +1, p, nrm, cfg)):
+            continue  # a gap between furniture (its sides not in line with the gap): not a doorway
         return j, Opening(float(c[0]), float(c[1]), float(nrm[0]), float(nrm[1]), width,
                           range_m=float(np.hypot(*c)))
     return None
+
+
+def _in_wall_line(
+    xs: npt.NDArray[np.float64],
+    ys: npt.NDArray[np.float64],
+    j: int,
+    step: int,
+    p: npt.NDArray[np.float64],
+    nrm: npt.NDArray[np.float64],
+    cfg: OpeningConfig,
+) -> bool:
+    """A doorway is a gap in a wall: the surface beside jamb j (followed away from the gap for
+    ``wall_check_m``) lies along the jamb-to-jamb line, within ``wall_offset_m`` (the jamb's own
+    end face is a wall thickness deep). Between two pieces of furniture it rarely does (a table's
+    corner and a rack's, seen across the room, proposed a packing "exit" the robot passed)."""
+    offsets = []
+    k = j + step
+    while 0 <= k < xs.shape[0] and math.hypot(xs[k] - xs[j], ys[k] - ys[j]) <= cfg.wall_check_m:
+        offsets.append(abs((xs[k] - p[0]) * nrm[0] + (ys[k] - p[1]) * nrm[1]))
+        k += step
+    return len(offsets) >= 2 and float(np.median(offsets)) <= cfg.wall_offset_m
 
 
 def _free_standing(
@@ -190,10 +216,12 @@ class OpeningMemory:
         """Merge one scan's openings (seen from ``pose``): an opening seen through a known nearer
         one belongs to the next room and is dropped, now or when the nearer one turns up."""
         if pose is not None:
-            known = [k for k in self.openings if k.sightings >= self.cfg.min_sightings] + found
+            known = [k for k in self.openings if k.sightings >= self.cfg.min_sightings and not k.excluded]
+            known += found
             found = [o for o in found if not any(through(pose, o, k) for k in known if k is not o)]
             self.openings = [
-                m for m in self.openings if not any(through(pose, m, k) for k in found if k is not m)
+                m for m in self.openings
+                if m.excluded or not any(through(pose, m, k) for k in found if k is not m)
             ]
         for o in found:
             k = self._nearest(o.x, o.y)
@@ -221,6 +249,14 @@ class OpeningMemory:
 
     def reject(self, opening_id: int) -> None:
         self.openings = [replace(o, rejected=True) if o.id == opening_id else o for o in self.openings]
+
+    def exclude_near(self, x: float, y: float, radius: float) -> None:
+        """An opening once passed without leaving the room: never a candidate, never committed to,
+        and no filter for what is seen through it (the real doorway may lie behind it)."""
+        self.openings = [
+            replace(o, rejected=True, excluded=True) if math.hypot(o.x - x, o.y - y) <= radius else o
+            for o in self.openings
+        ]
 
     def reject_near(self, x: float, y: float, radius: float) -> None:
         """The doorway the robot just came through is not an exit to look for."""

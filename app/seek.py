@@ -142,7 +142,7 @@ def opening_for_bearing(
     """The opening the identified transit view lies in (bearing left-positive, robot frame)."""
     best: tuple[float, Opening] | None = None
     for o in memory.openings:
-        if o.sightings < memory.cfg.min_sightings:
+        if o.sightings < memory.cfg.min_sightings or o.excluded:
             continue
         rx, ry = pose.to_robot(o.x, o.y)
         dist = math.hypot(rx, ry)

@@ -17,7 +17,7 @@ from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.matching import FeatureMatcher
 from app.odometry import OdomPose, WheelOdometry, wrap
 from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, through
-from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase
+from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase, opening_for_bearing
 from hal.diffdrive import DiffDrive
 from hal.types import DrivePowerState, DriveStatus, Twist, WheelState
 
@@ -82,6 +82,31 @@ def test_a_pillar_seen_through_the_doorway_is_no_jamb(pose: tuple[float, float, 
     o = found[0]
     assert math.hypot(o.x - DOOR[0], o.y - DOOR[1]) < 0.15
     assert o.width == pytest.approx(1.2, abs=0.15)
+
+
+def test_a_gap_between_furniture_is_no_doorway_and_the_doorway_beyond_it_is() -> None:
+    # packing-like: a table and a rack, a doorway in the west wall. From the east the table's
+    # corner and the rack's bound a 2.2 m gap with far floor behind (the old rule proposed it, and
+    # the robot passed it and called the transit reached); its sides are not in line with it.
+    room = [(-0.1, -0.1, 10.1, 0.0), (-0.1, 6.0, 10.1, 6.1), (-0.1, 0.0, 0.0, 2.4), (-0.1, 3.6, 0.0, 6.0),
+            (10.0, 0.0, 10.1, 6.0), (2.0, 1.7, 4.0, 2.7), (2.05, 4.9, 8.05, 5.8)]
+    east = (6.0, 3.0, 3.0)
+    assert find_openings(ray_cast(east, room), OdomPose(*east), FP.scanner_x_m) == []
+    near = (4.5, 3.3, math.pi)
+    found = find_openings(ray_cast(near, room), OdomPose(*near), FP.scanner_x_m)
+    assert [(round(o.x, 1), round(o.y, 1), round(o.width, 1)) for o in found] == [(0.0, 3.0, 1.2)]
+
+
+def test_an_excluded_opening_is_never_a_candidate_nor_hides_what_is_seen_through_it() -> None:
+    mem = OpeningMemory(OpeningConfig(min_sightings=1))
+    here = OdomPose(2.0, 2.5, 0.0)
+    gap = Opening(4.0, 2.6, 1.0, 0.0, 1.5, range_m=2.0)  # passed once without leaving the room
+    door = Opening(6.05, 2.6, 1.0, 0.0, 1.2, range_m=4.0)  # seen through it
+    mem.add([gap], here)
+    mem.exclude_near(4.0, 2.6, 0.6)
+    mem.add([door], here)
+    assert [round(o.x, 1) for o in mem.candidates(here)] == [6.0]
+    assert opening_for_bearing(here, mem, 0.0, SeekConfig()).x == pytest.approx(6.05)
 
 
 def test_no_opening_in_a_closed_room_or_a_gap_too_narrow_for_the_robot() -> None:

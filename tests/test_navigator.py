@@ -432,6 +432,31 @@ def test_the_current_next_and_just_left_rooms_are_on_the_plan() -> None:
     assert sim.state == "seek_transit" and str(sim.nav.status.plan[sim.nav.status.leg]) == "aisle->office"
 
 
+def test_still_in_the_room_just_left_after_the_grace_is_a_false_reached_and_replans() -> None:
+    cfg = replace(CFG, left_room_grace_s=3.0, left_room_cycles=8)
+    sim = Sim(cfg)
+    sim.to_seek("dock")
+    sim.reach("dock")  # a gap between furniture called passed: the robot is still in the dock
+    steps = 0
+    while not [r for r in sim.nav.history if r.dest == "replan"] and steps < 100:
+        sim.tick(estimate=estimate("dock"))
+        steps += 1
+    # not within the grace (RoomNet lags a real crossing), then after left_room_cycles of it
+    assert cfg.left_room_grace_s <= steps * DT < 100 * DT
+    replan = [r for r in sim.nav.history if r.dest == "replan"][-1]
+    assert replan.trigger == "off_plan" and "belief: dock" in replan.reason
+    assert sim.state == "seek_transit" and str(sim.nav.status.plan[0]).startswith("dock->")
+    # a look back through the door after the grace, shorter than left_room_cycles, changes nothing
+    sim = Sim(cfg)
+    sim.to_seek("dock")
+    sim.reach("dock")
+    for _ in range(40):
+        sim.tick(estimate=estimate("aisle"))
+    for _ in range(cfg.left_room_cycles - 1):
+        sim.tick(estimate=estimate("dock"))
+    assert not [r for r in sim.nav.history if r.dest == "replan"]
+
+
 def test_kidnapped_into_the_goal_room_or_a_dead_end() -> None:
     sim = Sim()
     sim.to_seek("dock")
