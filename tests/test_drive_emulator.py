@@ -379,6 +379,7 @@ def test_emulator_rejects_a_corrupt_eds(tmp_path: Path) -> None:
         emulators.add_drive(1, od=str(bad))
 
 
+@pytest.mark.realtime
 def test_step_while_the_real_time_thread_runs_is_refused(host: tuple[DriveEmulatorBus, can.BusABC]) -> None:
     emulators, _ = host
     emulators.start_realtime()
@@ -389,6 +390,7 @@ def test_step_while_the_real_time_thread_runs_is_refused(host: tuple[DriveEmulat
         emulators.stop()
 
 
+@pytest.mark.realtime
 def test_real_time_mode_sends_heartbeats_on_its_own(host: tuple[DriveEmulatorBus, can.BusABC]) -> None:
     emulators, raw = host
     emulators.drives[1].node.sdo[0x1017].raw = 10

@@ -10,6 +10,8 @@ import structlog
 
 from app.gc_pauses import GcPauseLog, freeze_start_up_objects
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: CI runs it alone (pyproject.toml)
+
 
 @pytest.fixture
 def unfrozen() -> Iterator[None]:

@@ -505,6 +505,7 @@ def test_sim_robot_stops_before_a_box_and_drives_on_when_clear() -> None:
         assert rig.pose.x > start.x + 0.2  # released after hold_s, re-enabled, moving again
 
 
+@pytest.mark.realtime
 def test_real_time_stack_stops_from_the_safety_thread() -> None:
     # A slow control loop (0.25 s): a stop within 50 ms cannot have waited for it.
     with SafetyBench(replace(CFG, hold_s=0.05), cycle_s=0.25) as bench:
@@ -514,6 +515,7 @@ def test_real_time_stack_stops_from_the_safety_thread() -> None:
     assert silence is not None and CFG.silence_timeout_s * 1e3 <= silence < CFG.silence_timeout_s * 1e3 + 100
 
 
+@pytest.mark.realtime
 @pytest.mark.slow
 @pytest.mark.parametrize("relay", [False, True], ids=["in-process", "stop-relay"])
 def test_stop_latency_over_200_events_under_the_perception_load(relay: bool) -> None:

@@ -43,6 +43,8 @@ from app.log import setup_logging
 from app.notify import Notifier
 from app.service import Service
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: CI runs it alone (pyproject.toml)
+
 MAP = demo_map_dir()
 
 

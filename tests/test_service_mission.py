@@ -28,6 +28,8 @@ from app.config import load_config
 from app.demo import DEMO_GOAL_ROOM, DEMO_GOAL_SEED, DEMO_WORLD, demo_map_dir
 from app.sim_goals import confirmed_goal_view
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: CI runs it alone (pyproject.toml)
+
 MISSION_TIMEOUT_S = 300.0  # real time; the same mission lock-step takes 93.7 simulated seconds
 GOAL_ROOM = DEMO_GOAL_ROOM
 GOAL_SEED = DEMO_GOAL_SEED

@@ -102,6 +102,7 @@ def test_lock_step_is_deterministic_to_the_bit() -> None:
     assert run() == run()
 
 
+@pytest.mark.realtime
 def test_real_time_rig_runs_the_threaded_reader_on_a_pty() -> None:
     with SimRig("warehouse-4", start="dock", realtime=True) as rig:
         lidar = rig.open_lidar()
@@ -114,6 +115,7 @@ def test_real_time_rig_runs_the_threaded_reader_on_a_pty() -> None:
         assert all(len(s.ranges) == 541 for s in scans)
 
 
+@pytest.mark.realtime
 def test_the_real_time_scanner_is_a_process_of_its_own_that_follows_the_robot() -> None:
     with SimRig("warehouse-4", start="dock", realtime=True) as rig:
         lidar = rig.open_lidar()

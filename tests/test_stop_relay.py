@@ -24,6 +24,8 @@ from hal.sim.s300_emulator import open_pty
 from hal.types import HalOpenError
 from hal.unixcan import UnixSocketBus, channel_dir
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: CI runs it alone (pyproject.toml)
+
 QUICK_STOP = RPDO_FRAME.pack(CW_QUICK_STOP, 0)
 CLEAR = np.full(BEAMS, 5.0)
 AHEAD = np.zeros(BEAMS, dtype=bool)
