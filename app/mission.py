@@ -193,9 +193,9 @@ class ControlLoop:
     def _reset_policy(self, target: Target, now: float) -> None:
         # through a doorway by any of the reached rules (door passed, the paper's, RoomNet's)
         came_through = self._target_kind == "transit" and self._transit_reached
-        if came_through and self._passing is not None and self._target_src:
-            o = self._passing.opening
-            self._last_pass = (o.x, o.y, self._target_src)
+        if came_through:  # each crossing replaces the last: only the latest can be a false one
+            o = self._passing.opening if self._passing is not None else None
+            self._last_pass = (o.x, o.y, self._target_src) if o is not None and self._target_src else None
         self._remember_false_exit(target)
         self._target_id = target.id
         self._target_kind = target.kind
@@ -220,7 +220,9 @@ class ControlLoop:
 
     def _remember_false_exit(self, target: Target) -> None:
         """Sent out of the room the last pass led out of (the navigator replanned from it): that
-        opening was no exit. Forgotten once a transit from another room is the target."""
+        opening was no exit. Forgotten once a transit from another room is the target. (A robot
+        pushed back into the room it just left would lose the real doorway this way, to its other
+        exits; the false "reached" is the common case.)"""
         src = target.edge.src if target.kind == "transit" and target.edge is not None else ""
         if target.kind == "transit" and src != self._false_exits_room:
             self._false_exits, self._false_exits_room = [], src
