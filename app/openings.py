@@ -34,8 +34,9 @@ class OpeningConfig:
     merge_m: float = 0.6  # candidates whose centres are this close are the same opening
     approach_m: float = 1.5  # the approach point: this far in front of the opening, room side
     min_sightings: int = 2  # seen in this many scans before it is a candidate
-    wall_check_m: float = 0.5  # the wall beside each jamb is looked at this far from it ...
-    wall_offset_m: float = 0.25  # ... and must lie this close to the jamb-to-jamb line (median)
+    wall_check_m: float = 0.6  # the wall beside each jamb is looked at this far from it ...
+    jamb_face_m: float = 0.2  # ... leaving out this much next to the jamb (its end face)
+    wall_offset_m: float = 0.3  # ... and the other jamb's side this close to its line (median)
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,32 +147,44 @@ def _far_jamb(
         depth = (xs[i + 1 : j] - p[0]) * nrm[0] + (ys[i + 1 : j] - p[1]) * nrm[1]
         if depth.min() < -0.1 or float(np.median(depth)) < cfg.see_through_m:
             return None
-        if not (_in_wall_line(xs, ys, i, -1, p, nrm, cfg) and _in_wall_line(xs, ys, j, +1, p, nrm, cfg)):
-            continue  # a gap between furniture (its sides not in line with the gap): not a doorway
+        near, far = _beside(xs, ys, i, -1, cfg), _beside(xs, ys, j, +1, cfg)
+        # (the other side is judged with its jamb point: furniture or a person may hide its wall)
+        if not (_in_line(near, np.vstack([q, far]), cfg) or _in_line(far, np.vstack([p, near]), cfg)):
+            continue  # a gap between furniture (its sides not in one line): not a doorway
         return j, Opening(float(c[0]), float(c[1]), float(nrm[0]), float(nrm[1]), width,
                           range_m=float(np.hypot(*c)))
     return None
 
 
-def _in_wall_line(
-    xs: npt.NDArray[np.float64],
-    ys: npt.NDArray[np.float64],
-    j: int,
-    step: int,
-    p: npt.NDArray[np.float64],
-    nrm: npt.NDArray[np.float64],
-    cfg: OpeningConfig,
-) -> bool:
-    """A doorway is a gap in a wall: the surface beside jamb j (followed away from the gap for
-    ``wall_check_m``) lies along the jamb-to-jamb line, within ``wall_offset_m`` (the jamb's own
-    end face is a wall thickness deep). Between two pieces of furniture it rarely does (a table's
-    corner and a rack's, seen across the room, proposed a packing "exit" the robot passed)."""
-    offsets = []
-    k = j + step
-    while 0 <= k < xs.shape[0] and math.hypot(xs[k] - xs[j], ys[k] - ys[j]) <= cfg.wall_check_m:
-        offsets.append(abs((xs[k] - p[0]) * nrm[0] + (ys[k] - p[1]) * nrm[1]))
+def _beside(
+    xs: npt.NDArray[np.float64], ys: npt.NDArray[np.float64], j: int, step: int, cfg: OpeningConfig
+) -> npt.NDArray[np.float64]:
+    """The scan points beside jamb j, followed away from the gap for ``wall_check_m`` (leaving
+    out the first ``jamb_face_m``: a jamb's end face runs across the wall)."""
+    pts = []
+    k = j
+    while 0 <= k < xs.shape[0]:
+        d = math.hypot(xs[k] - xs[j], ys[k] - ys[j])
+        if d > cfg.wall_check_m:
+            break
+        if d >= cfg.jamb_face_m:
+            pts.append((xs[k], ys[k]))
         k += step
-    return len(offsets) >= 2 and float(np.median(offsets)) <= cfg.wall_offset_m
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+
+
+def _in_line(wall: npt.NDArray[np.float64], other: npt.NDArray[np.float64], cfg: OpeningConfig) -> bool:
+    """A doorway is a gap in a wall: the line fitted to the wall beside one jamb passes the
+    surface beside the other within ``wall_offset_m`` (median; a jamb's end face is a wall
+    thickness deep, a box standing in the doorway a box's depth). Two pieces of furniture seen
+    across a room rarely line up (a table's corner and a rack's proposed a packing "exit" the robot
+    passed)."""
+    if wall.shape[0] < 3:
+        return False
+    c = wall.mean(axis=0)
+    _, _, vt = np.linalg.svd(wall - c)
+    normal = vt[-1]  # of the best-fit line through the wall's points
+    return float(np.median(np.abs((other - c) @ normal))) <= cfg.wall_offset_m
 
 
 def _free_standing(

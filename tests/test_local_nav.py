@@ -97,6 +97,16 @@ def test_a_gap_between_furniture_is_no_doorway_and_the_doorway_beyond_it_is() ->
     assert [(round(o.x, 1), round(o.y, 1), round(o.width, 1)) for o in found] == [(0.0, 3.0, 1.2)]
 
 
+@pytest.mark.parametrize("pose", [(3.0, 2.6, 0.0), (4.0, 1.2, 0.6), (2.5, 4.0, -0.5)])
+def test_the_gap_beside_a_box_standing_in_a_doorway_is_an_opening(pose: tuple[float, float, float]) -> None:
+    # warehouse-4 "obstacles": a 0.4 m box in the doorway, 5 cm from one jamb, leaves a 0.8 m gap
+    box = (5.95, 2.75, 6.35, 3.15)
+    found = find_openings(ray_cast(pose, [*WALLS, box]), OdomPose(*pose), FP.scanner_x_m)
+    assert len(found) == 1, found
+    o = found[0]
+    assert o.width == pytest.approx(0.75, abs=0.15) and 2.2 < o.y < 2.6 and abs(o.x - DOOR[0]) < 0.3, o
+
+
 def test_an_excluded_opening_is_never_a_candidate_nor_hides_what_is_seen_through_it() -> None:
     mem = OpeningMemory(OpeningConfig(min_sightings=1))
     here = OdomPose(2.0, 2.5, 0.0)
