@@ -6,7 +6,7 @@ the service's sections.
 
 This test is about the service path (socket, notify, real-time drivers and threads); the
 navigation itself is tested lock-step, where it is deterministic. dock -> storage -> packing: two
-doorways, 93.3 s lock-step. (Until 2026-12-21 the goal was the office: the storage -> packing
+doorways, 93.7 s lock-step. (Until 2026-12-21 the goal was the office: the storage -> packing
 doorway was paired with packing's pillar and called passed short of the door, and in real time the
 search ran past 600 s; app/openings.py's free-standing rule fixed that.)
 """
@@ -30,7 +30,7 @@ from app.sim_goals import confirmed_goal_view
 
 pytestmark = pytest.mark.realtime  # wall-clock timing: CI runs it alone (pyproject.toml)
 
-MISSION_TIMEOUT_S = 300.0  # real time; the same mission lock-step takes 93.3 simulated seconds
+MISSION_TIMEOUT_S = 300.0  # real time; the same mission lock-step takes 93.7 simulated seconds
 GOAL_ROOM = DEMO_GOAL_ROOM
 GOAL_SEED = DEMO_GOAL_SEED
 
