@@ -8,7 +8,9 @@ whether it is the planned transit (vision decides, the laser only proposes). Can
 the odometry frame and are forgotten when the robot leaves the room: no map is kept.
 
 An opening is a run of beams that see at least ``see_through_m`` beyond both of its jambs (the
-nearest points on either side), with the jambs ``min_width_m`` .. ``max_width_m`` apart.
+nearest points on either side), with the jambs ``min_width_m`` .. ``max_width_m`` apart. Two rules
+keep furniture out: a jamb is no free-standing post (a pillar seen through a doorway), and the
+gap lies in a wall (the wall beside one jamb, fitted as a line, passes the other jamb).
 """
 
 from __future__ import annotations
