@@ -199,7 +199,7 @@ class ControlLoop:
         self._remember_false_exit(target)
         self._target_id = target.id
         self._target_kind = target.kind
-        self._target_src = target.edge.src if target.kind == "transit" and target.edge is not None else ""
+        self._target_src = _source_room(target)
         self.tracker.reset()
         self.search.reset(now)
         self.goal_rule.reset()
@@ -223,7 +223,7 @@ class ControlLoop:
         opening was no exit. Forgotten once a transit from another room is the target. (A robot
         pushed back into the room it just left would lose the real doorway this way, to its other
         exits; the false "reached" is the common case.)"""
-        src = target.edge.src if target.kind == "transit" and target.edge is not None else ""
+        src = _source_room(target)
         if target.kind == "transit" and src != self._false_exits_room:
             self._false_exits, self._false_exits_room = [], src
         if self._last_pass is not None and target.kind == "transit" and self._last_pass[2] == src:
@@ -644,6 +644,11 @@ class ControlLoop:
                 turn = Twist(0.0, -turn.angular)  # the other way round is free
             return turn
         return twist
+
+
+def _source_room(target: Target) -> str:
+    """The room a transit target leads out of ("" for the goal)."""
+    return target.edge.src if target.kind == "transit" and target.edge is not None else ""
 
 
 def _describe(target: Target | None) -> str:
