@@ -35,6 +35,7 @@ from app.odometry import OdomPose, WheelOdometry, wrap
 from app.openings import Opening, OpeningMemory, find_openings, through
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
+from app.rear_memory import RearMemory, motion_clear
 from app.safety import SafetyInterlock, SafetyState
 from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
@@ -52,6 +53,7 @@ STUCK_TURN = 0.05  # rad/s
 STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
+RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
 ENTRY_BEHIND_M = 0.5  # search vantage points must lie this far ahead of the entry doorway's plane
 FALSE_EXIT_M = 0.6  # openings this close to one passed without leaving the room are not exits
@@ -117,6 +119,7 @@ class ControlLoop:
         # has a better source (an IMU)
         self._yaw = yaw
         self.openings = OpeningMemory()
+        self.rear = RearMemory(cfg.safety.footprint)  # past echoes: the blind floor behind the robot
         self.exit_search = ExitSearch()
         self.homing = GoalHoming(HomingConfig())
         self._scanner_x = cfg.safety.footprint.scanner_x_m
@@ -301,6 +304,7 @@ class ControlLoop:
         if scan is None or scan.scan_number == self._last_scan:
             return
         self._last_scan = scan.scan_number
+        self.rear.add(scan, pose)
         self.openings.add(find_openings(scan, pose, self._scanner_x, self.openings.cfg), pose)
         if self._entry is not None:
             self.openings.reject_near(*self._entry, ENTRY_REJECT_M)
@@ -618,6 +622,15 @@ class ControlLoop:
             return Twist(v, steer(match, self.cfg.policy))
         return visual_twist(match, decision, self.cfg.policy)
 
+    def _recovery_clear(self, twist: Twist) -> bool:
+        """A stuck recovery's move (reversing, turning in place) keeps the footprint off what the
+        scanner sees now and what it saw in the last seconds (the rear it cannot see)."""
+        pts = self.rear.points(self.odometry.pose)
+        scan = self.lidar.latest()
+        if scan is not None:
+            pts = np.concatenate((pts, scan_points(scan, self.cfg.safety.footprint, 2.0)))
+        return motion_clear(pts, twist.linear, twist.angular, RECOVERY_HORIZON_S, self.cfg.safety.footprint)
+
     def _unstick(self, desired: Twist, twist: Twist) -> Twist:
         """Stuck: the policy wants to move, avoidance or the field guard keep the robot standing (an
         obstacle between it and the target view, a pillar beside it while it must turn). Back off
@@ -635,14 +648,24 @@ class ControlLoop:
         if self._stuck >= STUCK_CYCLES:
             phase = (self._stuck - STUCK_CYCLES) % (BACK_OFF_CYCLES + TURN_CYCLES)
             if phase < BACK_OFF_CYCLES:
-                return Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+                back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+                if self._recovery_clear(back):
+                    return back
+                # Something the scanner saw on the way in is behind the robot now (a jamb it
+                # just passed): no blind reversing into it; turn at once instead.
+                log.info("back_off_blocked", cycles_left=BACK_OFF_CYCLES - phase)
+                self._stuck += BACK_OFF_CYCLES - phase
             side = 1.0 if self._open_heading >= 0 else -1.0
             scan = self.lidar.latest()
-            turn = Twist(0.0, side * self.cfg.navigator.rotate_rad_s)
-            if scan is not None and field_guard(scan, turn, self.cfg.policy.avoidance,
-                                                self.cfg.safety.footprint) != turn:
-                turn = Twist(0.0, -turn.angular)  # the other way round is free
-            return turn
+            turns = [Twist(0.0, w * self.cfg.navigator.rotate_rad_s) for w in (side, -side)]
+            free = [t for t in turns if self._recovery_clear(t)]
+            for turn in free:  # toward the open heading, else the other way round
+                if scan is None or field_guard(scan, turn, self.cfg.policy.avoidance,
+                                               self.cfg.safety.footprint) == turn:
+                    return turn
+            if turns[1] in free:
+                return turns[1]  # both turns swing the field onto something: the other way, as before
+            return Twist()  # a turn either way would touch: stand (the leg's time-out takes over)
         return twist
 
 

@@ -87,3 +87,28 @@ def test_kidnapped_robot_replans_from_the_room_it_finds_itself_in() -> None:
     assert any("office->packing" in r for r in legs), legs
     assert any(state == "approach_goal" for *_, state in result.trajectory)
     assert result.collisions == 0
+
+
+@pytest.mark.slow
+def test_the_stuck_recovery_does_not_back_into_the_jamb_it_drove_past() -> None:
+    """warehouse-8, session 5's episode 2 (dock-b -> archive): stuck beside the aisle's south wall
+    8 cm ahead of the dock-b doorway's jamb, the recovery reversed blind and touched the jamb
+    twice at 83.3 s. The scans remembered on the way in now stop the back-off first."""
+    import structlog
+
+    from app.config import load_config
+    from app.eval_missions import _goal_view, plan_episodes
+
+    ep = next(e for e in plan_episodes("warehouse-8", ["base", "obstacles"], 5, 0)
+              if e.index == 2 and e.variant == "base")
+    map_dir = demo_map_dir("warehouse-8")
+    cfg = load_config(map_dir / "roomnav.toml" if (map_dir / "roomnav.toml").is_file() else None)
+    goal_pose, image = _goal_view(ep, map_dir, cfg)
+    with structlog.testing.capture_logs() as logs:
+        result = run_sim_mission(
+            cfg, map_dir, world="warehouse-8", variant=None, start=Pose2D(*ep.start), goal_image=image,
+            goal_pose=(goal_pose.x, goal_pose.y), max_time_s=95.0, seed=ep.seed,
+        )
+    # the episode still comes to the stuck place (else this test no longer tests the recovery)
+    assert any(e["event"] == "back_off_blocked" for e in logs), "the back-off was never refused"
+    assert result.collisions == 0
