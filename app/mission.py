@@ -56,11 +56,14 @@ TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while 
 RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
 ENTRY_BEHIND_M = 0.5  # search vantage points must lie this far ahead of the entry doorway's plane
+LOOK_BACK_M = 4.0  # facing the entry doorway from this close, the camera sees the room behind it ...
+LOOK_BACK_RAD = math.radians(50.0)  # ... within half the D435's 69 deg colour field of view and 15 deg
 FALSE_EXIT_M = 0.6  # openings this close to one passed without leaving the room are not exits
 VANTAGES = 3  # search: full scans from this many more places before the search is exhausted
 VANTAGE_STEP_M = 3.0  # ... each at most this far from the last
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
+BLOCKED_PASSES = 2  # this many passes abandoned on one transit: its doorway is blocked (route around it)
 GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close, then turn to its yaw
 GOAL_POS_TOL_M = 0.2  # goal reached: a fresh estimate from the goal view puts it this close ...
 GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
@@ -131,6 +134,7 @@ class ControlLoop:
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
         self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
         self._passed = False
+        self._abandoned = 0  # doorway passes given up on the current target
         self._frame: Frame | None = None
         self._target_kind = ""
         self._target_src = ""
@@ -213,6 +217,7 @@ class ControlLoop:
         self.openings.clear()
         self._passing = None
         self._passed = False
+        self._abandoned = 0  # doorway passes given up on this target
         self._in_next = 0
         self._vantage = None
         self._looked = []
@@ -268,6 +273,20 @@ class ControlLoop:
         self.search.reset(now)
         log.info("search_vantage", x=round(best[0], 2), y=round(best[1], 2), looked=len(self._looked))
         return True
+
+    def _looking_back(self, pose: OdomPose) -> bool:
+        """The camera faces the doorway the robot entered this room by, from near it: RoomNet sees
+        the room behind that doorway (a search turn in session 6's episode 15 looked back into the
+        dock for 3 s and was taken for a false "reached")."""
+        if self._entry is None:
+            return False
+        ex, ey = self._entry
+        d = math.hypot(ex - pose.x, ey - pose.y)
+        if d > LOOK_BACK_M:
+            return False
+        if d < 0.5:
+            return True  # still in the doorway
+        return abs(wrap(math.atan2(ey - pose.y, ex - pose.x) - pose.yaw)) < LOOK_BACK_RAD
 
     def _behind_entry(self, x: float, y: float) -> bool:
         """(x, y) lies behind the doorway the robot entered this room by (within ENTRY_BEHIND_M of
@@ -382,6 +401,7 @@ class ControlLoop:
         if self._passing is not None and now - self._passing_since > PASS_TIMEOUT_S:
             # committed to an opening that leads nowhere (a gap between boxes seen through a door)
             log.info("door_pass_abandoned", opening=self._passing.opening.id)
+            self._abandoned += 1
             self.openings.reject(self._passing.opening.id)
             self._passing = None
             self.tracker.reset()  # its "reached" came from the score dips at this doorway
@@ -419,6 +439,7 @@ class ControlLoop:
             searching=search.action is SearchAction.TURN,
             exhausted=search.action is SearchAction.INIT_ROTATE and not self._new_vantage(now),
             reached_by=reached_by if reached else "",
+            blocked=f"{self._abandoned} passes abandoned" if self._abandoned >= BLOCKED_PASSES else "",
         )
         return report, match, (decision, search)
 
@@ -486,6 +507,7 @@ class ControlLoop:
             stale=tuple(stale),
             safety_fault=self._scanner_fault(safety.reason),
             safety_stop=safety.state is SafetyState.STOPPED,
+            looking_back=self._looking_back(pose),
             goal=self._pending.pop("goal", None),
             stop=bool(self._pending.pop("stop", False)),
             resume=bool(self._pending.pop("resume", False)),

@@ -88,6 +88,7 @@ class TargetReport:
     searching: bool = False
     exhausted: bool = False
     reached_by: str = ""  # which rule said reached (logged with the transition)
+    blocked: str = ""  # transit: why its doorway cannot be passed (the navigator routes around it)
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,6 +110,7 @@ class Observation:
     stale: tuple[str, ...] = ()
     safety_fault: str | None = None
     safety_stop: bool = False
+    looking_back: bool = False  # the camera faces the doorway the robot came in by (it sees the room left)
     goal: Goal | None = None
     stop: bool = False
     resume: bool = False
@@ -284,6 +286,9 @@ TRANSITIONS: Final[list[dict[str, Any]]] = [
     {"trigger": "off_plan", "source": ["seek_transit", "approach_goal"], "dest": "replan",
      "conditions": ["off_the_plan"], "before": ["_place_at_evidence"],
      "doc": "the belief names a room off the plan for navigator.replan_cycles (kidnapped, wrong door)"},
+    {"trigger": "route_around", "source": "seek_transit", "dest": "replan",
+     "conditions": ["doorway_blocked"], "before": ["_block_edge"],
+     "doc": "the policy cannot pass the edge's doorway, and another way exists: Dijkstra without that edge"},
     {"trigger": "target_lost", "source": ["seek_transit", "approach_goal"], "dest": "lost",
      "conditions": ["target_missing"],
      "doc": "the policy's search found nothing, or navigator.leg_timeout_s passed"},
@@ -379,6 +384,7 @@ class Navigator:
         self._target: Target | None = None
         self._target_seq = 0
         self._lost_count = 0
+        self._blocked: set[tuple[str, str]] = set()  # edges whose doorway the policy could not pass
         # Evidence and timers
         self._run_room: str | None = None  # consecutive confident estimates of one room
         self._run_len = 0
@@ -444,6 +450,8 @@ class Navigator:
     def _update_evidence(self, obs: Observation) -> None:
         est = obs.estimate
         room = self._evidence_room(est)
+        if obs.looking_back and room is not None and room == self._left_room():
+            room = None  # a look back through the doorway is no evidence of still being in that room
         if room is None:
             self._run_room, self._run_len, self._run_p = None, 0, 0.0
         elif room == self._run_room:
@@ -512,6 +520,11 @@ class Navigator:
     def _adopt_goal(self) -> None:
         self._goal = self._obs.goal
         self._lost_count = 0
+        self._blocked = set()  # a new mission tries every doorway again
+
+    def _block_edge(self) -> None:
+        assert self._target is not None and self._target.edge is not None
+        self._blocked.add((self._target.edge.src, self._target.edge.dst))
 
     def _place_at_evidence(self) -> None:
         self._room = self._run_room
@@ -665,6 +678,18 @@ class Navigator:
         where = f"{self._target.name}" if self._target is not None else "the plan"
         return self._because(f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles, off {where}")
 
+    def doorway_blocked(self) -> bool:
+        report = self._report()
+        target = self._target
+        if report is None or not report.blocked or target is None or target.edge is None:
+            return False
+        key = (target.edge.src, target.edge.dst)
+        around = self._plan_avoiding(self._room, self._blocked | {key})
+        if isinstance(around, NoPath):
+            return False  # no other way: keep trying this doorway (the leg time-out still applies)
+        route = ", ".join(str(e) for e in around)
+        return self._because(f"policy: {target.name} not passable ({report.blocked}); around it: {route}")
+
     def target_missing(self) -> bool:
         report = self._report()
         name = self._target.name if self._target is not None else "target"
@@ -712,10 +737,16 @@ class Navigator:
         return self._run_room if self.state == "classify" else self._room
 
     def _plan_for(self, room: str | None) -> list[TransitEdge] | NoPath:
+        """Dijkstra without the blocked edges; with them when there is no other way (a doorway
+        blocked a while ago may be clear again: better to try it than to give up)."""
+        plan = self._plan_avoiding(room, self._blocked)
+        return self._plan_avoiding(room, set()) if isinstance(plan, NoPath) and self._blocked else plan
+
+    def _plan_avoiding(self, room: str | None, blocked: set[tuple[str, str]]) -> list[TransitEdge] | NoPath:
         if room is None or self._goal is None:
             return NoPath(str(room), self._goal.room if self._goal else "?", [])
         try:
-            return self.topomap.plan(room, self._goal.room)
+            return self.topomap.plan(room, self._goal.room, avoid=blocked)
         except NoPath as exc:
             return exc
 

@@ -25,7 +25,7 @@ import re
 import shutil
 import statistics
 import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -275,11 +275,14 @@ class TopoMap:
         out = set(self._nx.successors(room))
         return [r for r in self.rooms if r in out]
 
-    def plan(self, src_room: str, dst_room: str, weight: Weight = "auto") -> list[TransitEdge]:
+    def plan(
+        self, src_room: str, dst_room: str, weight: Weight = "auto", avoid: Collection[tuple[str, str]] = ()
+    ) -> list[TransitEdge]:
         """The edges to cross, in order, on the cheapest path (Dijkstra) from one room to another.
 
         ``weight``: ``time`` (cost_s), ``distance`` (cost_m), or ``auto``: distance when every
-        edge has it, else time. ``[]`` when already there; ``NoPath`` when it cannot be reached.
+        edge has it, else time. ``avoid``: (src, dst) edges left out (a doorway found blocked).
+        ``[]`` when already there; ``NoPath`` when it cannot be reached.
         """
         self.room(src_room)
         self.room(dst_room)
@@ -287,8 +290,10 @@ class TopoMap:
             return []
         key = self._weight_key(weight)
         try:
+            # a weight of None hides the edge from Dijkstra
             rooms = nx.dijkstra_path(
-                self._nx, src_room, dst_room, weight=lambda u, v, d: _cost(d["edge"], key)
+                self._nx, src_room, dst_room,
+                weight=lambda u, v, d: None if (u, v) in avoid else _cost(d["edge"], key),
             )
         except nx.NetworkXNoPath:
             raise NoPath(src_room, dst_room, self.reachable_from(src_room)) from None

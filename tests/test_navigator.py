@@ -54,6 +54,7 @@ EDGES = [
     ("aisle", "storage", 6.0),
     ("storage", "aisle", 6.0),
     ("aisle", "vault", 5.0),  # no way back: from the vault nothing is reachable
+    ("dock", "storage", 20.0),  # the long way round (a blocked dock->aisle doorway)
 ]
 CFG = NavigatorConfig(
     init_rotate_deg=360.0,
@@ -266,6 +267,10 @@ SCENARIOS.update(
             Sim.to_approach,
             lambda s: s.tick(target=s.report(m_s=0.4, identified=True, reached=True)),
         ),
+        ("route_around", "seek_transit", "replan"): (
+            Sim.to_seek,
+            lambda s: s.tick(target=s.report(blocked="2 passes abandoned")),
+        ),
         ("retry", "lost", "init_rotate"): (Sim.to_seek, _lose),
         ("give_up", "lost", "stopped"): (_give_up, _lose),
     }
@@ -455,6 +460,51 @@ def test_still_in_the_room_just_left_after_the_grace_is_a_false_reached_and_repl
     for _ in range(cfg.left_room_cycles - 1):
         sim.tick(estimate=estimate("dock"))
     assert not [r for r in sim.nav.history if r.dest == "replan"]
+
+
+def test_a_look_back_through_the_doorway_after_the_grace_is_no_false_reached() -> None:
+    cfg = replace(CFG, left_room_grace_s=3.0, left_room_cycles=8)
+    sim = Sim(cfg)
+    sim.to_seek("dock")
+    sim.reach("dock")
+    for _ in range(100):  # a search turn facing back into the dock, long after the grace
+        sim.tick(estimate=estimate("dock"), looking_back=True)
+    assert not [r for r in sim.nav.history if r.dest == "replan"]
+    for _ in range(cfg.left_room_cycles):  # facing elsewhere, it still sees the dock: it never left
+        sim.tick(estimate=estimate("dock"))
+    assert [r for r in sim.nav.history if r.dest == "replan"]
+
+
+def test_a_doorway_the_policy_cannot_pass_is_routed_around_while_another_way_exists() -> None:
+    sim = Sim()
+    sim.to_seek("dock")  # goal office: dock->aisle, aisle->office
+    assert [str(e) for e in sim.nav.status.plan] == ["dock->aisle", "aisle->office"]
+    sim.tick(estimate=estimate("dock"), target=sim.report(blocked="2 passes abandoned"))
+    row = [r for r in sim.nav.history if r.trigger == "route_around"][-1]
+    assert "dock->aisle not passable (2 passes abandoned)" in row.reason
+    assert "around it: dock->storage, storage->aisle, aisle->office" in row.reason
+    assert sim.state == "seek_transit"
+    assert [str(e) for e in sim.nav.status.plan] == ["dock->storage", "storage->aisle", "aisle->office"]
+    # lost and classified in the dock again: the blocked doorway stays out of the plan ...
+    _lose(sim)
+    for _ in range(4):
+        sim.yaw += math.radians(100.0)
+        sim.tick(yaw=sim.yaw)
+    for _ in range(CFG.classify_cycles):
+        sim.tick(estimate=estimate("dock"))
+    assert [str(e) for e in sim.nav.status.plan] == ["dock->storage", "storage->aisle", "aisle->office"]
+    # ... until a new goal, which tries every doorway again
+    sim.tick(goal=goal("office"))
+    assert [str(e) for e in sim.nav.status.plan] == ["dock->aisle", "aisle->office"]
+
+
+def test_a_blocked_doorway_with_no_other_way_is_kept_trying() -> None:
+    sim = Sim()
+    sim.to_seek("aisle", goal("vault"))  # aisle->vault is the only way into the vault
+    sim.tick(estimate=estimate("aisle"), target=sim.report(blocked="2 passes abandoned"))
+    assert sim.state == "seek_transit"
+    assert not [r for r in sim.nav.history if r.trigger == "route_around"]
+    assert [str(e) for e in sim.nav.status.plan] == ["aisle->vault"]
 
 
 def test_kidnapped_into_the_goal_room_or_a_dead_end() -> None:
