@@ -200,14 +200,6 @@ def avoid(
     ok, now_clear = _admissible(points, v, w, cfg, footprint)
     if not ok.any():
         return AvoidanceResult(Twist(0.0, 0.0), now_clear, True, True, 0, heading)
-    # Prefer twists that field_guard will pass as they are: a turn in place that swings the
-    # protective field onto a box beside the robot would be cut to nothing afterwards, and the
-    # robot stood although a forward arc was open (session 6: the office's box, episode 15).
-    # (Where no moving twist keeps the field clear, as in a corridor narrower than the field,
-    # the choice is left as it was: the field guard and the interlock decide.)
-    safe = ok & _field_safe(points, v, w, cfg, footprint)
-    if (safe & ((v > 1e-9) | (np.abs(w) > 1e-9))).any():
-        ok = safe
     clear = _path_clearance(points, v, w, cfg, footprint)
     cost = (
         cfg.heading_weight * np.abs(w - ref.angular) / max(max_w, 1e-6)
@@ -272,30 +264,6 @@ def _clearance(
     dy = np.maximum(np.abs(ly) - footprint.half_width_m, 0.0)
     dist: FloatArray = np.sqrt((dx * dx + dy * dy).min(axis=2))
     return dist
-
-
-def _field_safe(
-    points: FloatArray, v: FloatArray, w: FloatArray, cfg: AvoidanceConfig, fp: FootprintConfig
-) -> npt.NDArray[np.bool_]:
-    """Which candidates bring no echo into the grown protective field over ``guard_horizon_s``
-    (field_guard's rule at the candidate's own speed; echoes already inside are not counted)."""
-    x0 = fp.scanner_x_m
-    x1 = x0 + cfg.field_front_m + cfg.field_margin_m
-    half = cfg.field_half_width_m + cfg.field_margin_m
-    fresh = ~((points[:, 0] >= x0) & (points[:, 0] <= x1) & (np.abs(points[:, 1]) <= half))
-    pts = points[fresh]
-    if pts.shape[0] == 0:
-        return np.ones(v.shape[0], dtype=bool)
-    steps = max(1, round(cfg.guard_horizon_s / cfg.step_s))
-    times = np.linspace(cfg.step_s, cfg.guard_horizon_s, steps)
-    x, y, yaw = rollout_poses(v, w, times)
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    px = pts[:, 0][None, None, :] - x[..., None]
-    py = pts[:, 1][None, None, :] - y[..., None]
-    lx, ly = c * px + s * py, -s * px + c * py
-    inside = (lx >= x0) & (lx <= x1) & (np.abs(ly) <= half)
-    out: npt.NDArray[np.bool_] = np.logical_not(inside.any(axis=(1, 2)))
-    return out
 
 
 def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: FootprintConfig) -> Twist:

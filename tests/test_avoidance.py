@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from app.avoidance import avoid, field_guard, rect_distance, rollout_poses, scan_points
+from app.avoidance import avoid, rect_distance, rollout_poses, scan_points
 from app.config import AvoidanceConfig, FootprintConfig
 from hal.sick_s300 import BEAMS, MAX_RANGE_M, beam_angles
 from hal.types import Scan, Twist
@@ -163,13 +163,3 @@ def test_avoid_is_fast_enough_for_the_control_loop() -> None:
         avoid(scan, Twist(0.4, 0.0), Twist(0.4, 0.0), CFG, FP)
     per_call = (time.perf_counter() - t0) / 10
     assert per_call < 0.03  # measured ~5 ms here; 30 ms leaves room for a loaded 2-core machine
-
-
-@pytest.mark.parametrize("current", [Twist(0.0, 0.065), Twist(0.0, 0.0)])
-def test_the_twist_chosen_is_one_the_field_guard_lets_through(current: Twist) -> None:
-    """A box ahead-left, the target further left: the cheapest turn swings the protective field
-    onto the box, and the field guard would cut it to nothing (the robot stood, session 6)."""
-    scan = ray_cast((0.0, 0.0, 0.0), [(0.6, 0.5, 1.1, 1.0)])
-    twist = avoid(scan, Twist(0.34, 0.36), current, CFG, FP).twist
-    assert twist != Twist(0.0, 0.0)
-    assert field_guard(scan, twist, CFG, FP) == twist
