@@ -646,7 +646,7 @@ class ControlLoop:
 
     def _recovery_clear(self, twist: Twist) -> bool:
         """A stuck recovery's move (reversing, turning in place) keeps the footprint off what the
-        scanner sees now and what it saw in the last seconds (the rear it cannot see)."""
+        scanner sees now and what it saw on the way here (the rear it cannot see now)."""
         pts = self.rear.points(self.odometry.pose)
         scan = self.lidar.latest()
         if scan is not None:
