@@ -61,11 +61,16 @@ def test_wheel_odometry_integrates_straight_runs_and_turns() -> None:
 # ----------------------------------------------------------------------------------- openings
 
 
+def the_opening(pose: tuple[float, float, float], boxes: list[tuple[float, float, float, float]]) -> Opening:
+    """The one opening a scan from ``pose`` among ``boxes`` proposes (fails if not exactly one)."""
+    found = find_openings(ray_cast(pose, boxes), OdomPose(*pose), FP.scanner_x_m)
+    assert len(found) == 1, found
+    return found[0]
+
+
 @pytest.mark.parametrize("pose", [(2.0, 2.5, 0.0), (3.0, 1.0, 0.8), (1.0, 4.0, -0.6)])
 def test_the_doorway_is_found_from_anywhere_in_the_room(pose: tuple[float, float, float]) -> None:
-    found = find_openings(ray_cast(pose, WALLS), OdomPose(*pose), FP.scanner_x_m)
-    assert len(found) == 1, found
-    o = found[0]
+    o = the_opening(pose, WALLS)
     assert math.hypot(o.x - DOOR[0], o.y - DOOR[1]) < 0.15
     assert o.width == pytest.approx(1.2, abs=0.15)
     assert o.nx == pytest.approx(1.0, abs=0.05)  # pointing out of the room, through the door
@@ -77,9 +82,7 @@ def test_a_pillar_seen_through_the_doorway_is_no_jamb(pose: tuple[float, float, 
     # with far floor behind it on both sides (warehouse-4's storage->packing door paired its jamb
     # with packing's pillar, and the real doorway was never proposed).
     pillar = (8.0, 1.75, 8.35, 2.1)
-    found = find_openings(ray_cast(pose, [*WALLS, pillar]), OdomPose(*pose), FP.scanner_x_m)
-    assert len(found) == 1, found
-    o = found[0]
+    o = the_opening(pose, [*WALLS, pillar])
     assert math.hypot(o.x - DOOR[0], o.y - DOOR[1]) < 0.15
     assert o.width == pytest.approx(1.2, abs=0.15)
 
@@ -101,9 +104,7 @@ def test_a_gap_between_furniture_is_no_doorway_and_the_doorway_beyond_it_is() ->
 def test_the_gap_beside_a_box_standing_in_a_doorway_is_an_opening(pose: tuple[float, float, float]) -> None:
     # warehouse-4 "obstacles": a 0.4 m box in the doorway, 5 cm from one jamb, leaves a 0.8 m gap
     box = (5.95, 2.75, 6.35, 3.15)
-    found = find_openings(ray_cast(pose, [*WALLS, box]), OdomPose(*pose), FP.scanner_x_m)
-    assert len(found) == 1, found
-    o = found[0]
+    o = the_opening(pose, [*WALLS, box])
     assert o.width == pytest.approx(0.75, abs=0.15) and 2.2 < o.y < 2.6 and abs(o.x - DOOR[0]) < 0.3, o
 
 
