@@ -29,7 +29,8 @@ import json
 import math
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -338,6 +339,30 @@ def _plots(results: list[EpisodeResult], world: str, out: Path) -> list[Path]:
     return paths
 
 
+def _as_finished(
+    pool: ProcessPoolExecutor, jobs: list[tuple[Episode, str, str | None, float, str | None]]
+) -> Iterator[EpisodeResult]:
+    """Results as the episodes finish (not in order), so each reaches the journal at once."""
+    futures = [pool.submit(_worker, job) for job in jobs]
+    for f in as_completed(futures):
+        yield f.result()
+
+
+def _progress_line(r: EpisodeResult, faults: bool) -> None:
+    e = r.episode
+    mark = "OK  " if r.success else "FAIL"
+    sys.stdout.write(
+        f"{mark} {e.method:7s} {e.variant:9s} #{e.index:02d} {e.start_room}->{e.goal_room}: "
+        f"{r.final_state}, "
+        f"{r.time_s:.0f} s, stop {r.distance_to_goal_m:.2f} m from the goal, path {r.path_m:.1f} m "
+        f"(shortest {e.shortest_m:.1f}), collisions {r.collisions}, replans {r.replans}"
+        f"{f', localisation error {r.loc_error_max_m:.2f} m max' if e.method == 'amcl' else ''}"
+        f"{_fault_note(r) if faults else ''}"
+        f"{' - ' + (r.error or r.reason) if not r.success else ''}\n"
+    )
+    sys.stdout.flush()
+
+
 def _cmd(args: argparse.Namespace) -> int:
     from app.demo import demo_map_dir
 
@@ -361,32 +386,54 @@ def _cmd(args: argparse.Namespace) -> int:
         given = ", ".join(unknown) or "(none)"
         sys.stderr.write(f"roomnav: unknown method {given} (valid: {', '.join(METHODS)})\n")
         return 2
+    from app.eval_journal import EpisodeJournal, episode_key, files_digest
+
     episodes = plan_episodes(args.world, variants, args.episodes, args.seed, methods)
-    jobs = [(ep, str(map_dir), args.config, args.max_time, args.faults) for ep in episodes]
     t0 = time.perf_counter()
-    results: list[EpisodeResult] = []
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=get_context("spawn")) as pool:
-        for r in pool.map(_worker, jobs):
-            results.append(r)
-            e = r.episode
-            mark = "OK  " if r.success else "FAIL"
+    journal = None
+    done: dict[str, EpisodeResult] = {}
+    from_journal: dict[str, int] = {}
+    if args.out:
+        # what a reused episode must share with this run; the episode itself is in its key
+        # (map and config by their bytes, so a fresh clone elsewhere resumes the same journal)
+        conditions = {"map": files_digest(map_dir),
+                      "config": files_digest(Path(args.config)) if args.config else None,
+                      "max_time_s": args.max_time, "faults": args.faults}
+        journal = EpisodeJournal(Path(args.out) / f"missions-{args.world}.journal.jsonl", conditions)
+        if args.resume:
+            found = journal.load()
+            planned = {episode_key(ep) for ep in episodes}
+            done = {k: r for k, r in found.results.items() if k in planned}
+            from_journal = dict(found.commits(planned))
             sys.stdout.write(
-                f"{mark} {e.method:7s} {e.variant:9s} #{e.index:02d} {e.start_room}->{e.goal_room}: "
-                f"{r.final_state}, "
-                f"{r.time_s:.0f} s, stop {r.distance_to_goal_m:.2f} m from the goal, path {r.path_m:.1f} m "
-                f"(shortest {e.shortest_m:.1f}), collisions {r.collisions}, replans {r.replans}"
-                f"{f', localisation error {r.loc_error_max_m:.2f} m max' if e.method == 'amcl' else ''}"
-                f"{_fault_note(r) if injected else ''}"
-                f"{' - ' + (r.error or r.reason) if not r.success else ''}\n"
-            )
-            sys.stdout.flush()
+                f"resume: {len(done)} of {len(episodes)} episodes from {journal.path}"
+                f" (commits: {', '.join(f'{c} {n}' for c, n in from_journal.items()) or 'none'})"
+                + (f"; {found.other_conditions} lines of other conditions skipped"
+                   if found.other_conditions else "")
+                + (f"; {found.unreadable} unreadable lines skipped" if found.unreadable else "") + "\n")
+        journal.start(resume=args.resume)
+    todo = [ep for ep in episodes if episode_key(ep) not in done]
+    jobs = [(ep, str(map_dir), args.config, args.max_time, args.faults) for ep in todo]
+    try:
+        with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=get_context("spawn")) as pool:
+            for r in _as_finished(pool, jobs):
+                if journal is not None:
+                    journal.append(r)
+                done[episode_key(r.episode)] = r
+                _progress_line(r, bool(injected))
+    finally:
+        if journal is not None:
+            journal.close()
+    results = [done[episode_key(ep)] for ep in episodes]  # the plan's order, however they finished
     rows = summarise(results, faults=bool(injected))
     text = table(rows)
     faults_line = (f"Faults in every episode (name@t:duration, simulated s after the episode's start; "
                    f"not injected where it ended first): {injected}" if injected else "")
     sys.stdout.write("\n" + (faults_line + "\n\n" if injected else "") + text + "\n")
     wall = time.perf_counter() - t0
-    sys.stdout.write(f"\n{len(results)} episodes in {wall:.0f} s wall ({args.jobs} workers)\n")
+    ran = len(jobs)
+    sys.stdout.write(f"\n{len(results)} episodes; {ran} run in {wall:.0f} s wall ({args.jobs} workers)"
+                     f"{f', {len(results) - ran} from the journal' if len(results) > ran else ''}\n")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -400,6 +447,13 @@ def _cmd(args: argparse.Namespace) -> int:
               f"--episodes {args.episodes} --methods {','.join(methods)} "
               f"--seed {args.seed}{f' --faults {args.faults}' if injected else ''}`", ""]
         md += [faults_line, ""] if injected else []
+        if from_journal:  # a resumed run says where its episodes come from
+            sources = dict(from_journal)
+            if ran and journal is not None:
+                sources[journal.commit] = sources.get(journal.commit, 0) + ran
+            by_commit = ", ".join(f"{c} ({n})" for c, n in sources.items())
+            md += [f"Episodes by the commit that ran them: {by_commit} "
+                   f"(`--resume` took {len(results) - ran} from the journal).", ""]
         md += [text, ""] + [f"![{p.stem}]({p.name})" for p in plots]
         (out / f"missions-{args.world}.md").write_text("\n".join(md) + "\n")
         sys.stdout.write(f"report: {out / f'missions-{args.world}.md'}\n")
@@ -419,6 +473,8 @@ def register_action(actions: argparse._SubParsersAction[argparse.ArgumentParser]
     p.add_argument("--jobs", type=int, default=2, help="worker processes (one per core)")
     p.add_argument("--max-time", type=float, default=400.0, help="simulated seconds per episode")
     p.add_argument("--out", default="reports", help="folder for the Markdown report, JSON and plots")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse the episodes the journal in --out has for the same conditions; run the rest")
     p.add_argument(
         "--faults", default=None, metavar="SPEC",
         help="inject faults into every episode: name[@t][:duration],... (t, duration in simulated s "
