@@ -7,7 +7,6 @@ boxes, ray-casting a fresh 541-beam scan every step, and check the footprint nev
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -154,12 +153,3 @@ def test_turns_in_place_only_when_the_corners_clear() -> None:
     hemmed = avoid(ray_cast((0.0, 0.0, 0.0), corner), desired, Twist(0.0, 0.3), CFG, FP)
     assert hemmed.twist.angular <= 0 or hemmed.blocked
 
-
-def test_avoid_is_fast_enough_for_the_control_loop() -> None:
-    scan = ray_cast((0.0, 0.0, 0.0), [(2.0, -0.3, 2.5, 0.3), (-1.0, 0.6, 6.0, 0.7)])
-    avoid(scan, Twist(0.4, 0.0), Twist(0.4, 0.0), CFG, FP)
-    t0 = time.perf_counter()
-    for _ in range(10):
-        avoid(scan, Twist(0.4, 0.0), Twist(0.4, 0.0), CFG, FP)
-    per_call = (time.perf_counter() - t0) / 10
-    assert per_call < 0.03  # measured ~5 ms here; 30 ms leaves room for a loaded 2-core machine

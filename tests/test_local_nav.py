@@ -117,7 +117,8 @@ def test_an_excluded_opening_is_never_a_candidate_nor_hides_what_is_seen_through
     mem.exclude_near(4.0, 2.6, 0.6)
     mem.add([door], here)
     assert [round(o.x, 1) for o in mem.candidates(here)] == [6.0]
-    assert opening_for_bearing(here, mem, 0.0, SeekConfig()).x == pytest.approx(6.05)
+    chosen = opening_for_bearing(here, mem, 0.0, SeekConfig())
+    assert chosen is not None and chosen.x == pytest.approx(6.05)
 
 
 def test_no_opening_in_a_closed_room_or_a_gap_too_narrow_for_the_robot() -> None:
