@@ -41,5 +41,5 @@ fi
 case ",$extras," in
   *,train,*) .venv/bin/python -m pip install -q "torch==2.13.0" ;;
 esac
-.venv/bin/python -m pip install -q -e ".[${extras}]"
+.venv/bin/python -m pip install -q -c constraints.txt -e ".[${extras}]"
 echo "setup.sh: ready (.venv, extras: ${extras})"
