@@ -541,11 +541,12 @@ class _Spin(Target):
 
 def test_slow_and_endless_inputs_are_hangs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     target = _Spin(tmp_path)
-    monkeypatch.setattr(fuzz, "HANG_CPU_S", 0.02)
+    # _Alarm and run_one read ABORT_S and HANG_CPU_S from app.fuzz.runner: patch them there.
+    monkeypatch.setattr("app.fuzz.runner.HANG_CPU_S", 0.02)
     assert run_one(target, FuzzInput(b"", {"cpu_s": 0.0}))[0] == "accepted"
     outcome, _wall, cpu, error = run_one(target, FuzzInput(b"", {"cpu_s": 0.05}))
     assert outcome == "hang" and cpu >= 0.05 and isinstance(error, TimeoutError)
-    monkeypatch.setattr(fuzz, "ABORT_S", 0.05)  # an input that never ends is stopped by SIGALRM
+    monkeypatch.setattr("app.fuzz.runner.ABORT_S", 0.05)  # an input that never ends is stopped by SIGALRM
     with fuzz._Alarm() as alarm:
         outcome, wall, _cpu, error = run_one(target, FuzzInput(b"", {"cpu_s": math.inf}), alarm)
     assert outcome == "hang" and wall < 5 and "still running" in str(error)
