@@ -63,7 +63,9 @@ VANTAGES = 3  # search: full scans from this many more places before the search 
 VANTAGE_STEP_M = 3.0  # ... each at most this far from the last
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
-BLOCKED_PASSES = 3  # this many passes abandoned on one transit: its doorway is blocked (route around it)
+BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its doorway is blocked (route
+#                    around it); counted over the mission, not the leg: in warehouse-4's obstacle
+#                    episodes the leg's time-out (and the retry that plans the same edge again) came first
 GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close, then turn to its yaw
 GOAL_POS_TOL_M = 0.2  # goal reached: a fresh estimate from the goal view puts it this close ...
 GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
@@ -134,7 +136,7 @@ class ControlLoop:
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
         self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
         self._passed = False
-        self._abandoned = 0  # doorway passes given up on the current target
+        self._abandoned: dict[tuple[str, str], int] = {}  # doorway passes given up, per edge, this goal
         self._frame: Frame | None = None
         self._target_kind = ""
         self._target_src = ""
@@ -217,7 +219,6 @@ class ControlLoop:
         self.openings.clear()
         self._passing = None
         self._passed = False
-        self._abandoned = 0  # doorway passes given up on this target
         self._in_next = 0
         self._vantage = None
         self._looked = []
@@ -400,8 +401,10 @@ class ControlLoop:
         arrived = self._arrived(target, estimate)
         if self._passing is not None and now - self._passing_since > PASS_TIMEOUT_S:
             # committed to an opening that leads nowhere (a gap between boxes seen through a door)
-            log.info("door_pass_abandoned", opening=self._passing.opening.id)
-            self._abandoned += 1
+            edge = _edge_key(target)
+            self._abandoned[edge] = self._abandoned.get(edge, 0) + 1
+            log.info("door_pass_abandoned", opening=self._passing.opening.id, edge="->".join(edge),
+                     passes_abandoned=self._abandoned[edge])
             self.openings.reject(self._passing.opening.id)
             self._passing = None
             self.tracker.reset()  # its "reached" came from the score dips at this doorway
@@ -439,9 +442,13 @@ class ControlLoop:
             searching=search.action is SearchAction.TURN,
             exhausted=search.action is SearchAction.INIT_ROTATE and not self._new_vantage(now),
             reached_by=reached_by if reached else "",
-            blocked=f"{self._abandoned} passes abandoned" if self._abandoned >= BLOCKED_PASSES else "",
+            blocked=self._blocked_text(target),
         )
         return report, match, (decision, search)
+
+    def _blocked_text(self, target: Target) -> str:
+        n = self._abandoned.get(_edge_key(target), 0) if target.kind == "transit" else 0
+        return f"{n} passes abandoned" if n >= BLOCKED_PASSES else ""
 
     def _streak(self, ok: bool) -> bool:
         self._goal_streak = self._goal_streak + 1 if ok else 0
@@ -517,6 +524,7 @@ class ControlLoop:
         cmd = self.navigator.tick(obs, now)
         if obs.goal is not None and self.navigator.goal is obs.goal:
             self._goal_features = self._pending_features
+            self._abandoned = {}  # a new mission tries every doorway again (as the navigator does)
         self._command = cmd
         t4 = time.perf_counter()
         timings["navigator"] = (t4 - t3) * 1e3
@@ -689,6 +697,12 @@ class ControlLoop:
                 return turns[1]  # both turns swing the field onto something: the other way, as before
             return Twist()  # a turn either way would touch: stand (the leg's time-out takes over)
         return twist
+
+
+def _edge_key(target: Target) -> tuple[str, str]:
+    """The edge a transit target crosses (src, dst); ("", "") for the goal."""
+    e = target.edge
+    return (e.src, e.dst) if target.kind == "transit" and e is not None else ("", "")
 
 
 def _source_room(target: Target) -> str:
