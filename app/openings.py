@@ -234,9 +234,12 @@ class OpeningMemory:
             known = [k for k in self.openings if k.sightings >= self.cfg.min_sightings and not k.excluded]
             known += found
             found = [o for o in found if not any(through(pose, o, k) for k in known if k is not o)]
+            # (a crossed-off opening stays, seen through something or not: dropped, its next
+            # sighting would be a new, unvisited opening; warehouse-8's aisle had the robot visit
+            # the dock-a doorway three times in one leg, as openings 11, 14 and 17)
             self.openings = [
                 m for m in self.openings
-                if m.excluded or not any(through(pose, m, k) for k in found if k is not m)
+                if m.excluded or m.rejected or not any(through(pose, m, k) for k in found if k is not m)
             ]
         for o in found:
             k = self._nearest(o.x, o.y)

@@ -233,3 +233,20 @@ def test_fused_goal_estimate_ignores_outliers_and_needs_agreement() -> None:
     est = homing.fused(0.3)
     assert est is not None and est.x == pytest.approx(2.0, abs=0.1) and est.y == pytest.approx(0.0, abs=0.1)
     assert homing.fused(100.0) is None  # odometry drifts: old estimates expire
+
+
+def test_a_crossed_off_opening_stays_crossed_off_when_seen_through_another() -> None:
+    """warehouse-8's aisle: the dock-a doorway, looked through and crossed off, was dropped from the
+    memory once a scan saw it through another opening, and came back as a new candidate (three
+    visits in one leg)."""
+    mem = OpeningMemory(OpeningConfig(min_sightings=1))
+    here = OdomPose(2.0, 2.5, 0.0)
+    door = Opening(6.05, 2.6, 1.0, 0.0, 1.2, range_m=4.0)
+    mem.add([door], here)
+    (visited,) = mem.candidates(here)
+    mem.reject(visited.id)
+    mem.add([Opening(4.0, 2.6, 1.0, 0.0, 1.5, range_m=2.0)], here)  # the door is behind this one now
+    mem.add([door], OdomPose(5.0, 2.5, 0.0))  # and seen again on its own, from past that one
+    kept = mem.get(visited.id)
+    assert kept is not None and kept.rejected and kept.sightings == 2  # the sighting merged into it
+    assert [round(o.x, 1) for o in mem.candidates(here)] == [4.0]
