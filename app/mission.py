@@ -62,7 +62,8 @@ FALSE_EXIT_M = 0.6  # openings this close to one passed without leaving the room
 VANTAGES = 3  # search: full scans from this many more places before the search is exhausted
 VANTAGE_STEP_M = 6.0  # ... each at most this far from the last (openings seen on the way are visited
 #                       first; 3 m vantages never reached the far end of warehouse-8's 24 m aisle)
-VANTAGE_TIMEOUT_S = 30.0  # ... and given up (look from where the robot stands) when not reached in this long
+VANTAGE_SLACK_S = 15.0  # ... and given up (look from where the robot stands) when not reached in this
+#                        long plus the way at half the seek speed (30 s gave up a 6 m one under way)
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
 BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its doorway is blocked (route
@@ -135,7 +136,7 @@ class ControlLoop:
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
         self._passing_since = 0.0
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
-        self._vantage_since = 0.0
+        self._vantage_deadline = 0.0
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
         self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
         self._passed = False
@@ -274,7 +275,8 @@ class ControlLoop:
         if best is None:
             return False
         self._vantage = best
-        self._vantage_since = now
+        way_m = math.hypot(best[0] - pose.x, best[1] - pose.y)
+        self._vantage_deadline = now + VANTAGE_SLACK_S + way_m / (0.5 * self.exit_search.cfg.speed_m_s)
         self.search.reset(now)
         log.info("search_vantage", x=round(best[0], 2), y=round(best[1], 2), looked=len(self._looked))
         return True
@@ -393,7 +395,7 @@ class ControlLoop:
             vx, vy = self._vantage
             if math.hypot(vx - pose.x, vy - pose.y) < 0.3 or decision.identified or homing:
                 self._vantage = None
-            elif self._stuck >= STUCK_CYCLES or now - self._vantage_since > VANTAGE_TIMEOUT_S:
+            elif self._stuck >= STUCK_CYCLES or now > self._vantage_deadline:
                 # A vantage point is only a place to look from: stuck on the way (warehouse-8 base
                 # episode 1 stood 0.45 m from one for 140 s, a turn in place toward it refused
                 # beside the aisle's wall) or too long under way, look from here instead.
