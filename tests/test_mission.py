@@ -112,3 +112,32 @@ def test_the_stuck_recovery_does_not_back_into_the_jamb_it_drove_past() -> None:
     # the episode still comes to the stuck place (else this test no longer tests the recovery)
     assert any(e["event"] == "back_off_blocked" for e in logs), "the back-off was never refused"
     assert result.collisions == 0
+
+
+@pytest.mark.slow
+def test_the_search_walks_the_long_aisle_to_its_far_doorway() -> None:
+    """warehouse-8, base episode 1 (office -> yard): the aisle->yard doorway is 20 m down the 24 m
+    aisle from where the robot enters it. With 3 m vantage points, a vantage it could not turn
+    toward beside the wall (stood 140 s) and the dock-a doorway visited again and again, the robot
+    never got past the aisle's west half in 600 s. Now vantage steps go up to 6 m, a vantage point
+    is given up when stuck, and a crossed-off doorway stays crossed off: the robot reaches the yard
+    and the goal."""
+    import structlog
+
+    from app.config import load_config
+    from app.eval_missions import _goal_view, plan_episodes
+
+    ep = next(e for e in plan_episodes("warehouse-8", ["base", "obstacles"], 2, 0)
+              if e.index == 1 and e.variant == "base")
+    assert (ep.start_room, ep.goal_room) == ("office", "yard")
+    map_dir = demo_map_dir("warehouse-8")
+    cfg = load_config(map_dir / "roomnav.toml" if (map_dir / "roomnav.toml").is_file() else None)
+    goal_pose, image = _goal_view(ep, map_dir, cfg)
+    with structlog.testing.capture_logs() as logs:
+        result = run_sim_mission(
+            cfg, map_dir, world="warehouse-8", variant=None, start=Pose2D(*ep.start), goal_image=image,
+            goal_pose=(goal_pose.x, goal_pose.y), max_time_s=450.0, seed=ep.seed,
+        )
+    reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
+    assert any("aisle->yard reached" in r for r in reached), reached
+    assert result.success and result.collisions == 0, (result.final_state, result.reason)
