@@ -235,8 +235,8 @@ class OpeningMemory:
             known += found
             found = [o for o in found if not any(through(pose, o, k) for k in known if k is not o)]
             # (a crossed-off opening stays, seen through something or not: dropped, its next
-            # sighting would be a new, unvisited opening; warehouse-8's aisle had the robot visit
-            # the dock-a doorway three times in one leg, as openings 11, 14 and 17)
+            # sighting would be a new, unvisited opening; in warehouse-8's aisle the robot visited
+            # the same doorway twice in one leg, as openings 11 and 14)
             self.openings = [
                 m for m in self.openings
                 if m.excluded or m.rejected or not any(through(pose, m, k) for k in found if k is not m)

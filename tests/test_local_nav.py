@@ -236,9 +236,9 @@ def test_fused_goal_estimate_ignores_outliers_and_needs_agreement() -> None:
 
 
 def test_a_crossed_off_opening_stays_crossed_off_when_seen_through_another() -> None:
-    """warehouse-8's aisle: the dock-a doorway, looked through and crossed off, was dropped from the
-    memory once a scan saw it through another opening, and came back as a new candidate (three
-    visits in one leg)."""
+    """warehouse-8's aisle: a doorway looked through and crossed off came back as a new candidate
+    (visited twice in one leg, as openings 11 and 14): the seen-through filter dropped crossed-off
+    openings with the rest, so the next sighting was a new, unvisited one."""
     mem = OpeningMemory(OpeningConfig(min_sightings=1))
     here = OdomPose(2.0, 2.5, 0.0)
     door = Opening(6.05, 2.6, 1.0, 0.0, 1.2, range_m=4.0)

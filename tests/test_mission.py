@@ -118,7 +118,7 @@ def test_the_stuck_recovery_does_not_back_into_the_jamb_it_drove_past() -> None:
 def test_the_search_walks_the_long_aisle_to_its_far_doorway() -> None:
     """warehouse-8, base episode 1 (office -> yard): the aisle->yard doorway is 20 m down the 24 m
     aisle from where the robot enters it. With 3 m vantage points, a vantage it could not turn
-    toward beside the wall (stood 140 s) and the dock-a doorway visited again and again, the robot
+    toward beside the wall (stood 140 s) and one doorway visited again and again, the robot
     never got past the aisle's west half in 600 s. Now vantage steps go up to 6 m, a vantage point
     is given up when stuck, and a crossed-off doorway stays crossed off: the robot reaches the yard
     and the goal."""
