@@ -53,6 +53,8 @@ STUCK_TURN = 0.05  # rad/s
 STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
+VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a search vantage point is
+#                      given up after two rounds of that recovery (10 s)
 RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
 ENTRY_BEHIND_M = 0.5  # search vantage points must lie this far ahead of the entry doorway's plane
@@ -395,13 +397,15 @@ class ControlLoop:
             vx, vy = self._vantage
             if math.hypot(vx - pose.x, vy - pose.y) < 0.3 or decision.identified or homing:
                 self._vantage = None
-            elif self._stuck >= STUCK_CYCLES or now > self._vantage_deadline:
-                # A vantage point is only a place to look from: stuck on the way (warehouse-8 base
-                # episode 1 stood 0.45 m from one for 140 s, a turn in place toward it refused
-                # beside the aisle's wall) or too long under way, look from here instead.
+            elif self._stuck >= VANTAGE_STUCK_CYCLES or now > self._vantage_deadline:
+                # A vantage point is only a place to look from: stuck on the way after two rounds of
+                # the stuck recovery (warehouse-8 base episode 1 stood 0.45 m from one for 140 s, a
+                # turn in place toward it refused beside the aisle's wall; giving up at once, before
+                # the recovery, left warehouse-4 base episode 6 standing in the packing doorway), or
+                # too long under way: look from here instead.
                 log.info("search_vantage_given_up", x=round(vx, 2), y=round(vy, 2),
                          left_m=round(math.hypot(vx - pose.x, vy - pose.y), 2),
-                         stuck=self._stuck >= STUCK_CYCLES)
+                         stuck=self._stuck >= VANTAGE_STUCK_CYCLES)
                 self._vantage = None
         if self._exit is not None or homing or self._passing is not None or self._vantage is not None:
             self.search.reset(now)  # moving with a purpose: not yet a reason to scan in place
