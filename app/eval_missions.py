@@ -445,7 +445,8 @@ def _cmd(args: argparse.Namespace) -> int:
         md = [f"# Missions: {args.world}", "",
               f"`roomnav eval missions --world {args.world} --variants {args.variants} "
               f"--episodes {args.episodes} --methods {','.join(methods)} "
-              f"--seed {args.seed}{f' --faults {args.faults}' if injected else ''}`", ""]
+              f"--seed {args.seed} --max-time {args.max_time:g}"
+              f"{f' --faults {args.faults}' if injected else ''}`", ""]
         md += [faults_line, ""] if injected else []
         if from_journal:  # a resumed run says where its episodes come from
             sources = dict(from_journal)
