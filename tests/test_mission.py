@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import MutableMapping
+from typing import Any
 
 import pytest
 
 from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_image_for
-from app.mission import run_sim_mission
+from app.eval_missions import Episode
+from app.mission import MissionResult, run_sim_mission
 from hal.sim.geometry import Pose2D
 
 
@@ -89,26 +92,35 @@ def test_kidnapped_robot_replans_from_the_room_it_finds_itself_in() -> None:
     assert result.collisions == 0
 
 
-@pytest.mark.slow
-def test_the_stuck_recovery_does_not_back_into_the_jamb_it_drove_past() -> None:
-    """warehouse-8, session 5's episode 2 (dock-b -> archive): stuck beside the aisle's south wall
-    8 cm ahead of the dock-b doorway's jamb, the recovery reversed blind and touched the jamb
-    twice at 83.3 s. The scans remembered on the way in now stop the back-off first."""
+def replay_episode(
+    world: str, index: int, *, max_time_s: float
+) -> tuple[Episode, MissionResult, list[MutableMapping[str, Any]]]:
+    """A base episode of `roomnav eval missions` (seed 0, variants base and obstacles, as the
+    evaluations that found the case), run alone: (episode, result, captured log events)."""
     import structlog
 
     from app.config import load_config
     from app.eval_missions import _goal_view, plan_episodes
 
-    ep = next(e for e in plan_episodes("warehouse-8", ["base", "obstacles"], 5, 0)
-              if e.index == 2 and e.variant == "base")
-    map_dir = demo_map_dir("warehouse-8")
+    ep = next(e for e in plan_episodes(world, ["base", "obstacles"], index + 1, 0)
+              if e.index == index and e.variant == "base")
+    map_dir = demo_map_dir(world)
     cfg = load_config(map_dir / "roomnav.toml" if (map_dir / "roomnav.toml").is_file() else None)
     goal_pose, image = _goal_view(ep, map_dir, cfg)
     with structlog.testing.capture_logs() as logs:
         result = run_sim_mission(
-            cfg, map_dir, world="warehouse-8", variant=None, start=Pose2D(*ep.start), goal_image=image,
-            goal_pose=(goal_pose.x, goal_pose.y), max_time_s=95.0, seed=ep.seed,
+            cfg, map_dir, world=world, variant=None, start=Pose2D(*ep.start), goal_image=image,
+            goal_pose=(goal_pose.x, goal_pose.y), max_time_s=max_time_s, seed=ep.seed,
         )
+    return ep, result, logs
+
+
+@pytest.mark.slow
+def test_the_stuck_recovery_does_not_back_into_the_jamb_it_drove_past() -> None:
+    """warehouse-8, session 5's episode 2 (dock-b -> archive): stuck beside the aisle's south wall
+    8 cm ahead of the dock-b doorway's jamb, the recovery reversed blind and touched the jamb
+    twice at 83.3 s. The scans remembered on the way in now stop the back-off first."""
+    _, result, logs = replay_episode("warehouse-8", 2, max_time_s=95.0)
     # the episode still comes to the stuck place (else this test no longer tests the recovery)
     assert any(e["event"] == "back_off_blocked" for e in logs), "the back-off was never refused"
     assert result.collisions == 0
@@ -122,22 +134,8 @@ def test_the_search_walks_the_long_aisle_to_its_far_doorway() -> None:
     never got past the aisle's west half in 600 s. Now vantage steps go up to 6 m, a vantage point
     is given up when stuck, and a crossed-off doorway stays crossed off: the robot reaches the yard
     and the goal."""
-    import structlog
-
-    from app.config import load_config
-    from app.eval_missions import _goal_view, plan_episodes
-
-    ep = next(e for e in plan_episodes("warehouse-8", ["base", "obstacles"], 2, 0)
-              if e.index == 1 and e.variant == "base")
+    ep, result, logs = replay_episode("warehouse-8", 1, max_time_s=450.0)
     assert (ep.start_room, ep.goal_room) == ("office", "yard")
-    map_dir = demo_map_dir("warehouse-8")
-    cfg = load_config(map_dir / "roomnav.toml" if (map_dir / "roomnav.toml").is_file() else None)
-    goal_pose, image = _goal_view(ep, map_dir, cfg)
-    with structlog.testing.capture_logs() as logs:
-        result = run_sim_mission(
-            cfg, map_dir, world="warehouse-8", variant=None, start=Pose2D(*ep.start), goal_image=image,
-            goal_pose=(goal_pose.x, goal_pose.y), max_time_s=450.0, seed=ep.seed,
-        )
     reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
     assert any("aisle->yard reached" in r for r in reached), reached
     assert result.success and result.collisions == 0, (result.final_state, result.reason)
