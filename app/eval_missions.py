@@ -388,6 +388,10 @@ def _cmd(args: argparse.Namespace) -> int:
         return 2
     from app.eval_journal import EpisodeJournal, episode_key, files_digest
 
+    if args.max_time is None:
+        from hal.sim.world import load_world
+
+        args.max_time = load_world(args.world).mission_time_s
     episodes = plan_episodes(args.world, variants, args.episodes, args.seed, methods)
     t0 = time.perf_counter()
     journal = None
@@ -472,7 +476,9 @@ def register_action(actions: argparse._SubParsersAction[argparse.ArgumentParser]
                    help="comma-separated: roomnav (goal picture), amcl (classical baseline, goal pose)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=2, help="worker processes (one per core)")
-    p.add_argument("--max-time", type=float, default=400.0, help="simulated seconds per episode")
+    p.add_argument("--max-time", type=float, default=None,
+                   help="simulated seconds per episode (default: the world's mission_time_s: "
+                        "400, warehouse-8 600)")
     p.add_argument("--out", default="reports", help="folder for the Markdown report, JSON and plots")
     p.add_argument("--resume", action="store_true",
                    help="reuse the episodes the journal in --out has for the same conditions; run the rest")

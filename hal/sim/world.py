@@ -321,6 +321,9 @@ class World:
     wall_height: float = 2.5
     wall_thickness: float = 0.2
     door_height: float = 2.1
+    # simulated seconds an evaluation episode gets by default (`roomnav eval missions --max-time`):
+    # the world's size sets how long a mission may take
+    mission_time_s: float = 400.0
     variant: str = ""  # the variant applied to this world, "" for the base scene
 
     # ------------------------------------------------------------------------- look-ups

@@ -43,7 +43,9 @@ _KINDS: dict[type, str] = {
     Room: "room", Door: "door", Poster: "poster", Shelf: "shelf", Pillar: "pillar", Box: "box",
     Marking: "marking", StartPose: "start", Move: "move", Tour: "tour",
 }
-_WORLD_KEYS = ("name", "description", "wall_height", "wall_thickness", "door_height", "variant")
+_WORLD_KEYS = (
+    "name", "description", "wall_height", "wall_thickness", "door_height", "mission_time_s", "variant"
+)
 
 
 class _Parser:
