@@ -347,6 +347,7 @@ def test_tours_start_at_a_start_pose_and_stay_free() -> None:
 
 def test_a_world_says_how_long_an_evaluation_episode_gets() -> None:
     assert parse_world(_doc(), "w.toml").mission_time_s == 400.0  # the default
-    assert parse_world(_doc(world={"name": "tiny", "mission_time_s": 900.0}), "w.toml").mission_time_s == 900.0
+    longer = parse_world(_doc(world={"name": "tiny", "mission_time_s": 900.0}), "w.toml")
+    assert longer.mission_time_s == 900.0
     assert load_world("warehouse-8").mission_time_s == 600.0  # 3-4 doorways and a 24 m aisle
     _reject(_doc(world={"name": "tiny", "mission_time_s": "long"}), "world", "mission_time_s")
