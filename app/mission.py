@@ -161,6 +161,7 @@ class ControlLoop:
         self._last_bearing: float | None = None
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
+        self._turn_refused = False  # the last cycle's turn in place would swing into a remembered echo
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -627,7 +628,16 @@ class ControlLoop:
             result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
             twist, self._open_heading = result.twist, result.heading_rad
         twist = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
-        return self._unstick(desired, twist)
+        # A turn in place swings the rear corners through floor the front-mounted scanner cannot
+        # see now (warehouse-8 base episode 17: a search turn beside the aisle's wall touched it
+        # twice). The echoes remembered on the way here must stay clear of it too; else stand, and
+        # the stuck recovery (its own moves checked the same way) takes over.
+        turning = twist.linear == 0.0 and twist.angular != 0.0
+        refused = turning and not self._recovery_clear(twist)
+        if refused and not self._turn_refused:
+            log.info("turn_refused_rear", angular=round(twist.angular, 2))
+        self._turn_refused = refused
+        return self._unstick(desired, Twist() if refused else twist)
 
     def _policy_twist(self, cmd: NavCommand, match: MatchResult | None, extras: Any) -> Twist:
         if cmd.twist is not None:

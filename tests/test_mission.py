@@ -139,3 +139,14 @@ def test_the_search_walks_the_long_aisle_to_its_far_doorway() -> None:
     reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
     assert any("aisle->yard reached" in r for r in reached), reached
     assert result.success and result.collisions == 0, (result.final_state, result.reason)
+
+
+@pytest.mark.slow
+def test_a_search_turn_does_not_swing_the_rear_into_the_wall_it_cannot_see() -> None:
+    """warehouse-8, base episode 17 (dock-b -> storage), with the 2026-12-22 search: at 204.7 s
+    and 218 s a search turn in place beside the aisle's south wall touched it with a rear corner,
+    which the front-mounted scanner cannot see. A turn in place now keeps the footprint clear of
+    the echoes remembered on the way, as the stuck recovery's moves do."""
+    _, result, logs = replay_episode("warehouse-8", 17, max_time_s=230.0)
+    assert any(e["event"] == "turn_refused_rear" for e in logs), "no turn was refused (the case moved)"
+    assert result.collisions == 0
