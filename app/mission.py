@@ -735,7 +735,7 @@ def _edge_key(target: Target) -> tuple[str, str]:
 
 def _source_room(target: Target) -> str:
     """The room a transit target leads out of ("" for the goal)."""
-    return target.edge.src if target.kind == "transit" and target.edge is not None else ""
+    return _edge_key(target)[0]
 
 
 def _describe(target: Target | None) -> str:
