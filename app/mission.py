@@ -695,10 +695,8 @@ class ControlLoop:
         slowly, then turn toward avoidance's open heading, so the next cycles see a way round
         instead of standing until the leg time-out."""
         wants = abs(desired.linear) >= STUCK_SPEED or abs(desired.angular) >= STUCK_TURN
-        if wants and abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN:
-            self._stuck += 1
-        else:
-            self._stuck = 0
+        standing = abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN
+        self._stuck = next_stuck_count(self._stuck, wants=wants, standing=standing)
         if self._stuck == STUCK_CYCLES and self._target_kind == "goal" and self._goal_est is not None:
             # the estimate is behind an obstacle or outside the room: a wrong estimate
             log.info("goal_estimate_unreachable")
@@ -725,6 +723,22 @@ class ControlLoop:
                 return turns[1]  # both turns swing the field onto something: the other way, as before
             return Twist()  # a turn either way would touch: stand (the leg's time-out takes over)
         return twist
+
+
+def next_stuck_count(count: int, *, wants: bool, standing: bool) -> int:
+    """Cycles the robot has been stuck: standing while the policy wants it to move. From
+    ``STUCK_CYCLES`` on, ``_unstick`` runs recovery rounds (back off, then turn); a round once begun
+    is finished even if avoidance offers a move meanwhile, and only a move at a round's last cycle
+    ends the recovery. (Avoidance offering a creep for one cycle after the first turn step is the
+    same corner again: warehouse-4 obstacles episode 6 stood 40 s beside the packing table's corner,
+    every recovery cut short after 0.1 s of its turn.)"""
+    if not wants:
+        return 0
+    if count >= STUCK_CYCLES:
+        round_len = BACK_OFF_CYCLES + TURN_CYCLES
+        if (count - STUCK_CYCLES) % round_len != round_len - 1:
+            return count + 1
+    return count + 1 if standing else 0
 
 
 def _edge_key(target: Target) -> tuple[str, str]:
@@ -881,4 +895,4 @@ def _perception_returns(rig: SimRig, now: float) -> float:
     return rig.advance(stall)
 
 
-__all__ = ["ControlLoop", "CycleReport", "MissionResult", "run_sim_mission"]
+__all__ = ["ControlLoop", "CycleReport", "MissionResult", "next_stuck_count", "run_sim_mission"]

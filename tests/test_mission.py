@@ -150,3 +150,23 @@ def test_a_search_turn_does_not_swing_the_rear_into_the_wall_it_cannot_see() -> 
     _, result, logs = replay_episode("warehouse-8", 17, max_time_s=230.0)
     assert any(e["event"] == "turn_refused_rear" for e in logs), "no turn was refused (the case moved)"
     assert result.collisions == 0
+
+
+def test_a_stuck_recovery_round_is_finished_once_begun() -> None:
+    """Standing STUCK_CYCLES while the policy wants to move starts a recovery round (back off, then
+    turn); a move offered for a cycle inside the round does not end it, one at its last cycle does."""
+    from app.mission import BACK_OFF_CYCLES, STUCK_CYCLES, TURN_CYCLES, next_stuck_count
+
+    n = 0
+    for _ in range(STUCK_CYCLES):
+        n = next_stuck_count(n, wants=True, standing=True)
+    assert n == STUCK_CYCLES  # the recovery begins
+    n = next_stuck_count(n, wants=True, standing=False)  # avoidance offers a creep: the same corner
+    assert n == STUCK_CYCLES + 1
+    for _ in range(BACK_OFF_CYCLES + TURN_CYCLES - 2):
+        n = next_stuck_count(n, wants=True, standing=False)
+    assert n == STUCK_CYCLES + BACK_OFF_CYCLES + TURN_CYCLES - 1  # the round's last cycle
+    assert next_stuck_count(n, wants=True, standing=True) == n + 1  # still standing: another round
+    assert next_stuck_count(n, wants=True, standing=False) == 0  # moving after the round: done
+    assert next_stuck_count(STUCK_CYCLES + 3, wants=False, standing=True) == 0  # nothing to do
+    assert next_stuck_count(5, wants=True, standing=False) == 0  # before a recovery, a move resets
