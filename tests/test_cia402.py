@@ -8,9 +8,11 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
+from canopen.sdo import SdoVariable
 from structlog.testing import capture_logs
 
 from hal import open_drive
@@ -289,7 +291,7 @@ class Rig:
         return self.until(lambda s: s.enabled)
 
 
-def make_rig(**overrides: object) -> tuple[DriveEmulatorPair, DriveConfig]:
+def make_rig(**overrides: Any) -> tuple[DriveEmulatorPair, DriveConfig]:
     cfg = replace(DriveConfig(interface="virtual", channel=f"cia402-{uuid.uuid4().hex}"), **overrides)
     return DriveEmulatorPair.from_config(cfg), cfg
 
@@ -542,5 +544,7 @@ def test_the_client_works_with_the_real_technosoft_eds(shared_data: Path) -> Non
             assert state.fault == ""
             assert state.left.velocity == pytest.approx(2.0, abs=1e-4)
             assert pair.left.velocity_units == PROFILES["technosoft-ipos"].velocity_to_drive(2.0)
-            assert pair.left.node.sdo[0x6083].raw == PROFILES["technosoft-ipos"].acceleration_to_drive(20.0)
+            acceleration = pair.left.node.sdo[0x6083]  # canopen types it variable, array or record
+            assert isinstance(acceleration, SdoVariable)
+            assert acceleration.raw == PROFILES["technosoft-ipos"].acceleration_to_drive(20.0)
     assert sum(e["event"] == "drive_no_rpdo_deadline" for e in logs) == 2

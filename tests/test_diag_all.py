@@ -135,7 +135,12 @@ def test_record_bundle(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert "not included: status.json" in capsys.readouterr().out  # no service is running
     with tarfile.open(out) as tar:
         names = set(tar.getnames())
-        read = lambda n: tar.extractfile(f"roomnav-bundle/{n}").read()  # noqa: E731
+
+        def read(n: str) -> bytes:
+            member = tar.extractfile(f"roomnav-bundle/{n}")
+            assert member is not None, n  # a regular file, not a directory
+            return member.read()
+
         for n in (
             "config.toml",
             "config.json",

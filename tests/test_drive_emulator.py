@@ -11,10 +11,12 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import can
 import canopen
 import pytest
+from canopen.sdo import SdoVariable
 
 from hal.cia402 import PROFILES, Cia402DriveBase
 from hal.config import DriveConfig
@@ -37,6 +39,14 @@ def host() -> Iterator[tuple[DriveEmulatorBus, can.BusABC]]:
         emulators.add_drive(1)
         frames(raw)  # its power-on boot-up
         yield emulators, raw
+
+
+def sdo_var(node: canopen.LocalNode, index: int) -> SdoVariable:
+    """The emulated drive's own ``sdo[index]``, known to be a variable (canopen types it as
+    variable, array or record)."""
+    var = node.sdo[index]
+    assert isinstance(var, SdoVariable), hex(index)
+    return var
 
 
 def frames(raw: can.BusABC) -> list[can.Message]:
@@ -74,7 +84,7 @@ def test_heartbeat_at_the_configured_period_in_simulated_time(
     host: tuple[DriveEmulatorBus, can.BusABC],
 ) -> None:
     emulators, raw = host
-    emulators.drives[1].node.sdo[0x1017].raw = 100  # local write, as an SDO download would do
+    sdo_var(emulators.drives[1].node, 0x1017).raw = 100  # local write, as an SDO download would do
     run(emulators, 0.0, 1.0)
     beats = [m for m in frames(raw) if m.arbitration_id == 0x701]
     assert len(beats) == 10
@@ -98,7 +108,7 @@ def test_sdo_server_on_the_real_technosoft_dictionary(shared_data: Path) -> None
                 assert node.sdo[0x6041].raw & 0x4F == 0x40  # switch on disabled
                 assert node.sdo[0x1400][1].raw == 0x205  # $NODEID + 0x200 resolved
                 node.sdo[0x6083].raw = 1000
-                assert emulators.drives[5].node.sdo[0x6083].raw == 1000
+                assert sdo_var(emulators.drives[5].node, 0x6083).raw == 1000
         finally:
             notifier.stop(timeout=1.0)
 
@@ -162,7 +172,7 @@ def test_under_voltage_when_disabled_clears_bit_4_without_a_fault(
 def test_communication_loss_silences_everything(host: tuple[DriveEmulatorBus, can.BusABC]) -> None:
     emulators, raw = host
     drive = emulators.drives[1]
-    drive.node.sdo[0x1017].raw = 50
+    sdo_var(drive.node, 0x1017).raw = 50
     drive.inject_comm_loss()
     t = run(emulators, 0.0, 0.5)
     drive.inject_overcurrent()  # its EMCY is lost too
@@ -177,7 +187,7 @@ def test_communication_loss_silences_everything(host: tuple[DriveEmulatorBus, ca
 # ------------------------------------------------------------------ with the real drive client
 
 
-def _pair(**cfg_overrides: object) -> tuple[DriveEmulatorPair, DriveConfig]:
+def _pair(**cfg_overrides: Any) -> tuple[DriveEmulatorPair, DriveConfig]:
     cfg = replace(DriveConfig(interface="virtual", channel=_channel()), **cfg_overrides)
     return DriveEmulatorPair.from_config(cfg), cfg
 
@@ -284,7 +294,7 @@ def _lossy_run(seed: int) -> tuple[list[int], tuple[int, int]]:
     """Heartbeats at 10 ms through a link losing half the frames: which ones came, and the counts."""
     channel = _channel()
     with DriveEmulatorBus(channel) as emulators, can.Bus(interface="virtual", channel=channel) as raw:
-        emulators.add_drive(1).node.sdo[0x1017].raw = 10
+        sdo_var(emulators.add_drive(1).node, 0x1017).raw = 10
         frames(raw)
         emulators.impair(LinkImpairment(drop_rate=0.5), seed=seed)
         came = []
@@ -317,7 +327,7 @@ def test_a_lossy_link_drops_frames_both_ways_seeded() -> None:
 def test_a_late_link_delays_frames_in_order_and_recovers(host: tuple[DriveEmulatorBus, can.BusABC]) -> None:
     emulators, raw = host
     drive = emulators.drives[1]
-    drive.node.sdo[0x1017].raw = 10
+    sdo_var(drive.node, 0x1017).raw = 10
     emulators.impair(LinkImpairment(delay_s=0.05, jitter_s=0.03), seed=1)
     seen: list[tuple[int, float]] = []
     t = 0.0
@@ -393,7 +403,7 @@ def test_step_while_the_real_time_thread_runs_is_refused(host: tuple[DriveEmulat
 @pytest.mark.realtime
 def test_real_time_mode_sends_heartbeats_on_its_own(host: tuple[DriveEmulatorBus, can.BusABC]) -> None:
     emulators, raw = host
-    emulators.drives[1].node.sdo[0x1017].raw = 10
+    sdo_var(emulators.drives[1].node, 0x1017).raw = 10
     beat = threading.Event()
 
     def on_frame(msg: can.Message) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import canopen
 import pytest
-from canopen.objectdictionary import ODRecord, ODVariable, datatypes
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable, datatypes
 
 from hal.cia402 import PROFILES, builtin_dictionary, check_dictionary, load_dictionary, open_cia402
 from hal.config import DriveConfig
@@ -35,14 +35,28 @@ def eds(shared_data: Path, tmp_path: Path) -> Path:
     return copy
 
 
+def var(od: ObjectDictionary, index: int) -> ODVariable:
+    """``od[index]``, known to be a variable (canopen types it as variable, array or record)."""
+    obj = od[index]
+    assert isinstance(obj, ODVariable), hex(index)
+    return obj
+
+
+def subs(od: ObjectDictionary, index: int) -> ODRecord | ODArray:
+    """``od[index]``, known to have sub-indices (a record or an array)."""
+    obj = od[index]
+    assert isinstance(obj, (ODRecord, ODArray)), hex(index)
+    return obj
+
+
 def test_real_eds_resolves_the_cia402_objects_with_their_types(eds: Path) -> None:
     od = canopen.import_od(str(eds), 3)
     for index, data_type in CIA402_TYPES.items():
         obj = od[index]
         assert isinstance(obj, ODVariable), hex(index)
         assert obj.data_type == data_type, hex(index)
-    assert od[0x6040].pdo_mappable and od[0x60FF].pdo_mappable and od[0x606C].pdo_mappable
-    assert od[0x6040].writable and not od[0x6041].writable
+    assert var(od, 0x6040).pdo_mappable and var(od, 0x60FF).pdo_mappable and var(od, 0x606C).pdo_mappable
+    assert var(od, 0x6040).writable and not var(od, 0x6041).writable
 
 
 def test_real_eds_pdo_mapping_objects(eds: Path) -> None:
@@ -54,15 +68,15 @@ def test_real_eds_pdo_mapping_objects(eds: Path) -> None:
         for sub in range(1, 9):
             assert record[sub].data_type == datatypes.UNSIGNED32
         assert record[1].default == first
-    assert od[0x1400][1].default == 0x203  # $NODEID + 0x200, resolved for node 3
-    assert od[0x1800][1].default == 0x183
-    assert 5 in od[0x1800] and 5 not in od[0x1400]  # TPDO event timer; no RPDO deadline object
+    assert subs(od, 0x1400)[1].default == 0x203  # $NODEID + 0x200, resolved for node 3
+    assert subs(od, 0x1800)[1].default == 0x183
+    assert 5 in subs(od, 0x1800) and 5 not in subs(od, 0x1400)  # TPDO event timer; no RPDO deadline object
     assert 0x6084 not in od  # the iPOS has no separate profile deceleration
 
 
 def test_real_eds_passes_the_client_check(eds: Path) -> None:
     od = load_dictionary(str(eds), 1, TECHNOSOFT)
-    assert od[0x6083].data_type == datatypes.UNSIGNED32
+    assert var(od, 0x6083).data_type == datatypes.UNSIGNED32
 
 
 def test_builtin_dictionary_passes_the_check_and_survives_an_eds_round_trip() -> None:
@@ -74,8 +88,8 @@ def test_builtin_dictionary_passes_the_check_and_survives_an_eds_round_trip() ->
     text.name = "builtin.eds"  # import_od picks the format from the name
     again = canopen.import_od(text, 4)
     check_dictionary(again, "exported built-in", GENERIC)
-    assert again[0x1400][1].default == 0x204
-    assert again[0x1400][5].data_type == datatypes.UNSIGNED16
+    assert subs(again, 0x1400)[1].default == 0x204
+    assert subs(again, 0x1400)[5].data_type == datatypes.UNSIGNED16
 
 
 def _corrupt(eds: Path, how: str) -> None:

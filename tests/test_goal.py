@@ -11,12 +11,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 import pytest
 import structlog
+from _images import read_rgb
 from test_mapping import H, W, World, write_drive
 
 from app.config import NavigatorConfig
@@ -35,7 +37,7 @@ HELD_OUT = (1, 3, 5)  # TUM frames between two the drive showed
 def tum(shared_data: Path) -> list[np.ndarray]:
     files = sorted((shared_data / "tum-fr3-long-office").glob("*.png"))
     assert len(files) == 17
-    return [cv2.resize(cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB), (W, H)) for f in files]
+    return [cv2.resize(read_rgb(f), (W, H)) for f in files]
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +195,8 @@ def _twins() -> TopoMap:
 
 def test_roomnet_picks_between_rooms_that_match_alike(matcher: FeatureMatcher) -> None:
     twins = _twins()
-    picture = cv2.warpAffine(twins.image("a0"), np.float32([[1, 0, 4], [0, 1, 2]]), (W, H))
+    shift = np.array([[1, 0, 4], [0, 1, 2]], np.float32)
+    picture = cast(npt.NDArray[np.uint8], cv2.warpAffine(twins.image("a0"), shift, (W, H)))  # cv2: MatLike
     assert resolve_goal(picture, twins, None, matcher).room == "aisle_a"  # a tie: map order
     net = FakeRoomNet(twins.rooms, [0.2, 0.7, 0.1])
     goal = resolve_goal(picture, twins, net, matcher)

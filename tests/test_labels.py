@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from _images import read_rgb
 from _synthetic import wall_texture
 from mcap.reader import NonSeekingReader, make_reader
 
@@ -233,7 +234,7 @@ def _room_frames(
         out = []
         for i in range(n):
             dx, dy = rng.normal(0.0, 4.0, 2)
-            shift = np.float32([[1, 0, dx], [0, 1, dy]])
+            shift = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
             src = tum[min(int(i / fps), len(tum) - 1)]  # the TUM frames are ~1 s apart
             out.append(cv2.warpAffine(src, shift, (W, H), borderMode=cv2.BORDER_REFLECT))
         return out
@@ -282,7 +283,7 @@ def _multi_room_recording(
 def tum_small(shared_data: Path) -> list[np.ndarray]:
     files = sorted((shared_data / "tum-fr3-long-office").glob("*.png"))
     assert len(files) == 17
-    return [cv2.resize(cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB), (W, H)) for f in files]
+    return [cv2.resize(read_rgb(f), (W, H)) for f in files]
 
 
 SEGMENTS = [

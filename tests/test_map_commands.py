@@ -93,7 +93,7 @@ def _two_room_drive(path: Path, labels: bool = True) -> None:
         for i in range(16 * 5):
             t = i / 5
             room = next(r for r, a, b in plan if a <= t < b)
-            shift = np.float32([[1, 0, (i % 20) - 10], [0, 1, 0]])
+            shift = np.array([[1, 0, (i % 20) - 10], [0, 1, 0]], np.float32)
             img = cv2.warpAffine(walls[room], shift, (W, H), borderMode=cv2.BORDER_REFLECT)
             img = np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
             w.write_frame(Frame(10.0 + t, i, img, intr))

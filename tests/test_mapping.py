@@ -9,12 +9,15 @@ grows as the robot comes closer, so the frames along an approach differ and have
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
 import pytest
+from _images import read_rgb
 from _synthetic import wall_texture
 
 from app.labels import LabelSpan
@@ -31,8 +34,8 @@ from app.mapping import (
     select_frames,
 )
 from app.recording import RecordingWriter
-from app.topomap import MapError, TopoMap, load_map
-from hal.types import Frame, Intrinsics
+from app.topomap import MapError, MapImage, TopoMap, load_map
+from hal.types import Frame, Intrinsics, UInt8Image
 
 W, H = 320, 240
 FPS = 5.0
@@ -65,7 +68,7 @@ class World:
             src = self.tum[int(s) % len(self.tum)]  # the TUM frames are ~1 s apart
             dx, dy = 3.0 * np.sin(7.0 * s), 3.0 * np.cos(5.0 * s)
             return cv2.warpAffine(
-                src, np.float32([[1, 0, dx], [0, 1, dy]]), (W, H), borderMode=cv2.BORDER_REFLECT
+                src, np.array([[1, 0, dx], [0, 1, dy]], np.float32), (W, H), borderMode=cv2.BORDER_REFLECT
             )
         wall = self.walls[room]
         x = int(40 + 30.0 * s) % (wall.shape[1] - 400)  # the robot drives along the wall
@@ -99,7 +102,7 @@ def write_drive(
     world: World,
     segments: list[tuple[str, float]],
     *,
-    label_overrides: list[tuple[float, float, str]] = (),  # type: ignore[assignment]
+    label_overrides: Sequence[tuple[float, float, str]] = (),
     blur_at: tuple[float, float] | None = None,
     burst_at: tuple[float, float] | None = None,
     odometry: bool = True,
@@ -133,7 +136,7 @@ def write_drive(
             else:
                 img = np.clip(img.astype(np.int16) + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
             if blur_at is not None and blur_at[0] <= s < blur_at[1]:
-                img = cv2.GaussianBlur(img, (0, 0), 4.0)
+                img = cast(UInt8Image, cv2.GaussianBlur(img, (0, 0), 4.0))  # cv2 types it MatLike
                 drive.blurred.append(t)
             w.write_frame(Frame(t, i, img, INTR), jpeg_quality=90)
             if odometry:
@@ -144,7 +147,7 @@ def write_drive(
 
 
 def _label_events(
-    segments: list[tuple[str, float]], starts: np.ndarray, overrides: list[tuple[float, float, str]]
+    segments: list[tuple[str, float]], starts: np.ndarray, overrides: Sequence[tuple[float, float, str]]
 ) -> list[tuple[float, str]]:
     def truth(s: float) -> str:
         return segments[min(int(np.searchsorted(starts, s, side="right") - 1), len(segments) - 1)][0]
@@ -162,7 +165,7 @@ def _label_events(
 def tum(shared_data: Path) -> list[np.ndarray]:
     files = sorted((shared_data / "tum-fr3-long-office").glob("*.png"))
     assert len(files) == 17
-    return [cv2.resize(cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB), (W, H)) for f in files]
+    return [cv2.resize(read_rgb(f), (W, H)) for f in files]
 
 
 @pytest.fixture(scope="module")
@@ -361,6 +364,12 @@ def test_crossings_merge_across_recordings_with_median_cost(built: TopoMap) -> N
     assert built.edge("aisle", "dock").crossing_costs_s[0] == pytest.approx(30.3 - 24.0, abs=0.01)
 
 
+def _approach_m(img: MapImage) -> float:
+    """A transit image's ``approach_m``, which the build sets."""
+    assert img.approach_m is not None, img.id
+    return img.approach_m
+
+
 def test_transit_sets_are_distinctive_and_in_approach_order(
     built: TopoMap, drives: tuple[Drive, Drive]
 ) -> None:
@@ -368,7 +377,7 @@ def test_transit_sets_are_distinctive_and_in_approach_order(
         images = built.transit_set(e.src, e.dst)
         assert 3 <= len(images) <= 8, e
         assert {img.room for img in images} <= {e.src, e.dst}
-        approach = [img.approach_m for img in images]
+        approach = [_approach_m(img) for img in images]
         assert approach == sorted(approach), e  # merged sets: by distance to the door
         if e.crossings == 1:
             times = [img.timestamp for img in images]
@@ -418,7 +427,8 @@ def test_images_keep_the_recorded_size_and_the_camera_model(built: TopoMap) -> N
     assert cam.coeffs == INTR.coeffs
     img = next(iter(built.graph.images.values()))
     assert built.image(img.id).shape == (H, W, 3)
-    doc = json.loads((built.root / "map.json").read_text())  # type: ignore[operator]
+    assert built.root is not None
+    doc = json.loads((built.root / "map.json").read_text())
     assert doc["schema_version"] == 1 and doc["mapping"]["approach_s"] == CFG.approach_s
 
 

@@ -7,9 +7,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from _images import read_rgb
 
 from app.config import MatchingConfig
 from app.matching import FeatureMatcher, ImageFeatures, MatchingError
@@ -21,7 +21,7 @@ TUM = "tum-fr3-long-office"
 def load_tum(shared_data: Path) -> tuple[list[float], list[UInt8Image]]:
     files = sorted((shared_data / TUM).glob("*.png"))
     assert len(files) == 17, f"expected the 17 TUM frames in {shared_data / TUM}"
-    images = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
+    images = [read_rgb(f) for f in files]
     return [float(f.stem) for f in files], images
 
 
@@ -80,6 +80,7 @@ def test_matching_is_deterministic(tum: tuple[list[float], list[UInt8Image], lis
     _, images, feats = tum
     again = FeatureMatcher()
     f3 = again.describe(images[3])
+    assert f3.descriptors is not None and feats[3].descriptors is not None
     assert np.array_equal(f3.points, feats[3].points) and np.array_equal(f3.descriptors, feats[3].descriptors)
     a, b = FeatureMatcher().match(feats[3], feats[0]), again.match(f3, feats[0])
     assert (a.m_s, a.inliers, a.scale_ratio, a.target_x) == (b.m_s, b.inliers, b.scale_ratio, b.target_x)

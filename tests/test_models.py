@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
@@ -26,6 +27,9 @@ from models.backbones import (
 )
 from models.dataset import AugmentConfig, DataConfig, augment, load_drive, sample_windows, split_drives
 from models.roomnet import HEAD_MODES, RoomNet, RoomNetHead
+
+if TYPE_CHECKING:
+    from models.train import TrainConfig
 
 torch.set_num_threads(1)  # two shared cores on the build machine
 
@@ -88,7 +92,7 @@ def make_site(root: Path, drives: int = 3, seconds: float = 8.0) -> tuple[Path, 
     return site, recs
 
 
-def tiny_config(**changes: object):  # type: ignore[no-untyped-def]
+def tiny_config(**changes: Any) -> TrainConfig:
     from models.train import TrainConfig, with_overrides
 
     base = TrainConfig(
@@ -109,9 +113,9 @@ def test_vgg16_layers_match_torchvision_features() -> None:
     assert convs == list(VGG16_CONV_INDICES) == [0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28]
     assert pools == [4, 9, 16, 23, 30]
     assert all(isinstance(layers[i + 1], nn.ReLU) for i in convs)
-    widths = [layers[i].out_channels for i in convs]  # type: ignore[union-attr]
+    widths = [layers[i].out_channels for i in convs]
     assert widths == [64, 64, 128, 128, 256, 256, 256, 512, 512, 512, 512, 512, 512]
-    assert all(layers[i].kernel_size == (3, 3) and layers[i].padding == (1, 1) for i in convs)  # type: ignore[union-attr]
+    assert all(layers[i].kernel_size == (3, 3) and layers[i].padding == (1, 1) for i in convs)
     assert count_parameters(vgg) == 14_714_688
     assert vgg.feature_dim == 512
 
@@ -138,6 +142,7 @@ def test_vgg16_loads_a_torchvision_state_dict_from_a_file(tmp_path: Path) -> Non
     ]
 
     loaded = build_backbone("vgg16", path).eval()
+    assert isinstance(loaded, VGG16Backbone)  # build_backbone is typed to return any Backbone
     for (k, a), b in zip(
         reference.features.state_dict().items(), loaded.features.state_dict().values(), strict=True
     ):
@@ -148,7 +153,11 @@ def test_vgg16_loads_a_torchvision_state_dict_from_a_file(tmp_path: Path) -> Non
 
     bare = tmp_path / "features-only.pth"  # vgg16().features.state_dict(): keys "0.weight", ...
     torch.save(reference.features.state_dict(), bare)
-    assert torch.equal(build_backbone("vgg16", bare).features[28].weight, reference.features[28].weight)
+    from_bare = build_backbone("vgg16", bare)
+    assert isinstance(from_bare, VGG16Backbone)
+    got, want = from_bare.features[28], reference.features[28]
+    assert isinstance(got, nn.Conv2d) and isinstance(want, nn.Conv2d)  # nn.Sequential items are Modules
+    assert torch.equal(got.weight, want.weight)
 
 
 def test_vgg16_weights_problems_name_the_file(tmp_path: Path) -> None:

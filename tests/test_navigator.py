@@ -20,6 +20,7 @@ import math
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -121,15 +122,15 @@ class Sim:
     def state(self) -> str:
         return self.nav.state
 
-    def tick(self, dt: float = DT, **obs: object) -> NavCommand:
+    def tick(self, dt: float = DT, **obs: Any) -> NavCommand:
         self.t += dt
-        self.cmd = self.nav.tick(Observation(**obs), self.t)  # type: ignore[arg-type]
+        self.cmd = self.nav.tick(Observation(**obs), self.t)
         return self.cmd
 
-    def report(self, **kw: object) -> TargetReport:
+    def report(self, **kw: Any) -> TargetReport:
         target = self.nav.status.target
         assert target is not None, f"no target in state {self.state}"
-        return TargetReport(target.id, **kw)  # type: ignore[arg-type]
+        return TargetReport(target.id, **kw)
 
     # -- reaching states
 
@@ -210,8 +211,14 @@ def _give_up(s: Sim) -> None:
         assert s.state == "seek_transit"
 
 
+def _to_last_edge(s: Sim) -> None:
+    s.to_seek()
+    s.reach("dock")
+
+
 # (trigger, source, dest) -> (reach the source, fire the row). dest None: an internal transition.
-Scenario = tuple[Callable[[Sim], None], Callable[[Sim], None]]
+# What the two callables return (a command, a list of them) is ignored.
+Scenario = tuple[Callable[[Sim], object], Callable[[Sim], object]]
 SCENARIOS: dict[tuple[str, str, str | None], Scenario] = {}
 for _state, _reach in REACH.items():
     if _state != "stopped":
@@ -256,10 +263,7 @@ SCENARIOS.update(
         ("classify_timeout", "classify", "lost"): (Sim.to_classify, lambda s: [s.tick() for _ in range(31)]),
         ("transit_reached", "seek_transit", "reached"): (Sim.to_seek, lambda s: s.reach("dock")),
         ("next_edge", "reached", "seek_transit"): (Sim.to_seek, lambda s: s.reach("dock")),
-        ("last_edge", "reached", "approach_goal"): (
-            lambda s: (s.to_seek(), s.reach("dock")),
-            lambda s: s.reach("aisle"),
-        ),
+        ("last_edge", "reached", "approach_goal"): (_to_last_edge, lambda s: s.reach("aisle")),
         ("planned", "replan", "seek_transit"): (Sim.to_seek, lambda s: s.kidnap("storage")),
         ("planned", "replan", "approach_goal"): (Sim.to_seek, lambda s: s.kidnap("office")),
         ("planned", "replan", "stopped"): (Sim.to_seek, lambda s: s.kidnap("vault")),
@@ -278,7 +282,7 @@ SCENARIOS.update(
 
 
 def _rows() -> list[tuple[str, str, str | None]]:
-    out = []
+    out: list[tuple[str, str, str | None]] = []
     for row in TRANSITIONS:
         sources = [row["source"]] if isinstance(row["source"], str) else row["source"]
         out.extend((row["trigger"], src, row["dest"]) for src in sources)
@@ -326,6 +330,7 @@ def test_the_table_is_data_built_into_a_queued_machine() -> None:
 
 def test_a_mission_from_start_up_to_the_declared_stop() -> None:
     sim = Sim()
+    cmd: NavCommand | None  # also holds sim.cmd below, which is None before the first tick
     cmd = sim.tick()
     assert (sim.state, cmd.mode, cmd.twist) == ("idle", Mode.STOP, Twist(0.0, 0.0))
     sim.to_init_rotate()

@@ -16,9 +16,9 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from _images import read_rgb
 
 from app.config import PolicyConfig
 from app.matching import FeatureMatcher, MatchResult
@@ -43,9 +43,7 @@ def load_tum(shared_data: Path) -> tuple[list[float], list[UInt8Image]]:
     """The 17 frames (RGB) and their capture times (the file names)."""
     files = sorted((shared_data / "tum-fr3-long-office").glob("*.png"))
     assert len(files) == 17
-    return [float(f.stem) for f in files], [
-        cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files
-    ]
+    return [float(f.stem) for f in files], [read_rgb(f) for f in files]
 
 
 @pytest.fixture(scope="module")

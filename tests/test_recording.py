@@ -12,10 +12,12 @@ import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import TypedDict
 
 import cv2
 import numpy as np
 import pytest
+from _images import read_rgb
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -47,7 +49,7 @@ def tum_rgb(shared_data: Path) -> list[np.ndarray]:
     """Four real 640x480 frames, RGB."""
     files = sorted((shared_data / "tum-fr3-long-office").glob("*.png"))[:4]
     assert len(files) == 4
-    return [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
+    return [read_rgb(f) for f in files]
 
 
 @pytest.fixture
@@ -81,9 +83,19 @@ def make_wheels(t: float) -> WheelState:
     return WheelState(t, left, right, fault="right drive in fault")
 
 
-def write_sample_recording(path: Path, tum_rgb: list[np.ndarray]) -> dict[str, list[object]]:
+class Written(TypedDict):
+    """What write_sample_recording wrote, by kind."""
+
+    frames: list[Frame]
+    scans: list[Scan]
+    odom: list[tuple[float, float, float, float, float, float]]  # t, x, y, yaw, v, w
+    wheels: list[WheelState]
+    labels: list[tuple[float, str]]  # t, room
+
+
+def write_sample_recording(path: Path, tum_rgb: list[np.ndarray]) -> Written:
     """Frames with depth, scans, odometry, wheels and labels at 10 Hz from t = 100 s."""
-    written: dict[str, list[object]] = {"frames": [], "scans": [], "odom": [], "wheels": [], "labels": []}
+    written: Written = {"frames": [], "scans": [], "odom": [], "wheels": [], "labels": []}
     with RecordingWriter(path, chunk_duration_s=0.25, metadata={"site": "test hall", "drive": 7}) as w:
         for i, rgb in enumerate(tum_rgb):
             t = 100.0 + 0.1 * i
@@ -108,7 +120,7 @@ def write_sample_recording(path: Path, tum_rgb: list[np.ndarray]) -> dict[str, l
 
 
 @pytest.fixture
-def sample(tmp_path: Path, tum_rgb: list[np.ndarray]) -> tuple[Path, dict[str, list[object]]]:
+def sample(tmp_path: Path, tum_rgb: list[np.ndarray]) -> tuple[Path, Written]:
     path = tmp_path / "drive.mcap"
     return path, write_sample_recording(path, tum_rgb)
 
@@ -117,7 +129,7 @@ def sample(tmp_path: Path, tum_rgb: list[np.ndarray]) -> tuple[Path, dict[str, l
 
 
 def test_round_trip_frames_depth_scans_odometry_wheels_labels(
-    sample: tuple[Path, dict[str, list[object]]],
+    sample: tuple[Path, Written],
 ) -> None:
     path, written = sample
     reader = RecordingReader(path)
@@ -146,17 +158,16 @@ def test_round_trip_frames_depth_scans_odometry_wheels_labels(
         assert (got_scan.status, got_scan.protocol_version) == (want_scan.status, want_scan.protocol_version)
     odom = list(reader.odometry())
     assert len(odom) == len(written["odom"])
-    for o, (t, x, y, yaw, v, w) in zip(odom, written["odom"], strict=True):  # type: ignore[misc]
+    for o, (t, x, y, yaw, v, w) in zip(odom, written["odom"], strict=True):
         assert (o.timestamp, o.x, o.y, o.yaw, o.v, o.w) == pytest.approx((t, x, y, yaw, v, w), abs=1e-9)
     wheels = list(reader.wheels())
-    assert [w.timestamp for w in wheels] == pytest.approx([w.timestamp for w in written["wheels"]], abs=1e-9)  # type: ignore[attr-defined]
+    assert [w.timestamp for w in wheels] == pytest.approx([w.timestamp for w in written["wheels"]], abs=1e-9)
     assert [replace(w, timestamp=0.0) for w in wheels] == [
         replace(w, timestamp=0.0) for w in written["wheels"]
-    ]  # type: ignore[type-var]
+    ]
     labels = reader.labels()
     assert [(lab.timestamp, lab.room, lab.source) for lab in labels] == [
-        (pytest.approx(t), room, "sim")
-        for t, room in written["labels"]  # type: ignore[misc]
+        (pytest.approx(t), room, "sim") for t, room in written["labels"]
     ]
     info = reader.info()
     assert not info.truncated and info.unreadable_bytes == 0
@@ -170,7 +181,7 @@ def test_round_trip_frames_depth_scans_odometry_wheels_labels(
     assert reader.verify() == info.message_count
 
 
-def test_reduced_decoding_and_frame_skipping(sample: tuple[Path, dict[str, list[object]]]) -> None:
+def test_reduced_decoding_and_frame_skipping(sample: tuple[Path, Written]) -> None:
     path, _ = sample
     frames = list(RecordingReader(path).frames(reduce=4, min_interval_s=0.15))
     assert [f.frame_number for f in frames] == [40, 42]
@@ -195,7 +206,7 @@ def test_calibration_written_once_and_on_change(tmp_path: Path) -> None:
 
 
 def test_opens_with_the_mcap_reader_and_foxglove_decoders(
-    sample: tuple[Path, dict[str, list[object]]],
+    sample: tuple[Path, Written],
 ) -> None:
     path, _ = sample
     with open(path, "rb") as f:
@@ -219,7 +230,7 @@ def test_opens_with_the_mcap_reader_and_foxglove_decoders(
             if channel.topic == TOPIC_COLOR:
                 assert decoded.format == "jpeg" and decoded.frame_id
                 image = cv2.imdecode(np.frombuffer(decoded.data, np.uint8), cv2.IMREAD_COLOR)
-                assert image.shape == (480, 640, 3)
+                assert image is not None and image.shape == (480, 640, 3)
                 # The message's own timestamp and the log time are one clock.
                 assert decoded.timestamp.seconds * 10**9 + decoded.timestamp.nanos == message.log_time
             elif channel.topic == TOPIC_CALIBRATION:
@@ -371,8 +382,8 @@ def test_sigkill_mid_write_keeps_every_flushed_chunk(
 
     # The mcap package's own linear reader gets the same frames before it meets the cut.
     independent = 0
-    with open(path, "rb") as f, pytest.raises(Exception):  # noqa: B017 - whatever it raises at the cut
-        for _, channel, _ in NonSeekingReader(f).iter_messages(log_time_order=False):
+    with open(path, "rb") as stream, pytest.raises(Exception):  # noqa: B017 - whatever it raises at the cut
+        for _, channel, _ in NonSeekingReader(stream).iter_messages(log_time_order=False):
             independent += channel.topic == TOPIC_COLOR
         raise RuntimeError("no cut")  # a file that reads to the end would be a test failure
     assert independent >= frames_on_disk
@@ -421,9 +432,7 @@ def test_check_command_on_a_corrupt_file_is_one_line(
     assert len(err) == 1 and "noise.mcap" in err[0] and "not an MCAP recording" in err[0]
 
 
-def test_garbage_after_the_header_reads_as_cut_short(
-    tmp_path: Path, sample: tuple[Path, dict[str, list[object]]]
-) -> None:
+def test_garbage_after_the_header_reads_as_cut_short(tmp_path: Path, sample: tuple[Path, Written]) -> None:
     path, _ = sample
     data = path.read_bytes()
     with open(path, "rb") as f:
@@ -438,7 +447,7 @@ def test_garbage_after_the_header_reads_as_cut_short(
 
 
 def test_damaged_chunk_in_a_complete_file_fails_verification(
-    tmp_path: Path, sample: tuple[Path, dict[str, list[object]]]
+    tmp_path: Path, sample: tuple[Path, Written]
 ) -> None:
     path, _ = sample
     data = bytearray(path.read_bytes())
@@ -459,9 +468,7 @@ def _cuts(size: int, count: int) -> Iterator[int]:
     yield from sorted({*np.linspace(0, size, count, dtype=int).tolist(), size - 1, size - 8, size - 9})
 
 
-def test_every_cut_opens_or_fails_cleanly(
-    tmp_path: Path, sample: tuple[Path, dict[str, list[object]]]
-) -> None:
+def test_every_cut_opens_or_fails_cleanly(tmp_path: Path, sample: tuple[Path, Written]) -> None:
     path, _ = sample
     data = path.read_bytes()
     previous = -1

@@ -261,10 +261,10 @@ def test_holds_until_clear_for_hold_s_and_an_intrusion_restarts_the_hold() -> No
     assert drive.names()[-1] == "enable"
 
 
-def test_re_enable_waits_for_the_drives_to_leave_operation_enabled() -> None:
+def test_re_enable_waits_for_the_drives_to_leave_operation_enabled(monkeypatch: pytest.MonkeyPatch) -> None:
     lock, drive, t = armed()
     enabled = DriveStatus(1, power_state=DrivePowerState.OPERATION_ENABLED)
-    drive.state = lambda: WheelState(0.0, enabled, replace(enabled, node_id=2))
+    monkeypatch.setattr(drive, "state", lambda: WheelState(0.0, enabled, replace(enabled, node_id=2)))
     lock.process(scan(1, protective=slice(270, 271)), t)
     t = clear_until(lock, t + PERIOD, t + PERIOD + CFG.hold_s + PERIOD)
     assert lock.status(t).state is SafetyState.CLEAR

@@ -108,7 +108,7 @@ def test_malformed_requests_are_refused_and_change_nothing(running: Running) -> 
     rng = np.random.default_rng(0)
     _, noise = cv2.imencode(".png", rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
     noise_b64 = base64.b64encode(noise.tobytes()).decode()
-    cases = [
+    cases: list[tuple[dict[str, Any], str]] = [
         ({"op": "goal", "image_id": "img-9999"}, "bad_goal"),  # not in the map
         ({"op": "goal", "image_b64": bad_png}, "bad_image"),
         ({"op": "goal", "image_b64": noise_b64}, "bad_goal"),  # a picture of no mapped place

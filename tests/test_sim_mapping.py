@@ -128,7 +128,7 @@ def test_the_recording_opens_with_the_mcap_reader_and_the_foxglove_decoders(driv
             assert stamp == message.log_time  # one clock inside and outside the messages
             if channel.topic == TOPIC_COLOR and counts[channel.topic] % 500 == 1:
                 image = cv2.imdecode(np.frombuffer(decoded.data, np.uint8), cv2.IMREAD_COLOR)
-                assert decoded.format == "jpeg" and image.shape == (240, 320, 3)
+                assert decoded.format == "jpeg" and image is not None and image.shape == (240, 320, 3)
             elif channel.topic == TOPIC_SCAN:
                 assert len(decoded.ranges) == 541 and len(decoded.intensities) == 541
             elif channel.topic == TOPIC_CALIBRATION:

@@ -12,6 +12,7 @@ import itertools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -27,7 +28,7 @@ MAX_CROSS = 15  # inliers between frames of different rooms
 SEE_THROUGH = 0.03  # a view showing more than 3 % of another room "sees into" it
 HEADINGS = (0.0, 90.0, 180.0, 270.0)
 
-_orb = cv2.ORB_create(1000)
+_orb = cv2.ORB.create(1000)
 _bf = cv2.BFMatcher(cv2.NORM_HAMMING)
 
 
@@ -61,8 +62,8 @@ def inliers(a: Features, b: Features) -> int:
                 best[m[0].trainIdx] = m[0]
     if len(best) < 8:
         return 0
-    pa = np.float32([ka[m.queryIdx].pt for m in best.values()])
-    pb = np.float32([kb[m.trainIdx].pt for m in best.values()])
+    pa = np.array([ka[m.queryIdx].pt for m in best.values()], np.float32)
+    pb = np.array([kb[m.trainIdx].pt for m in best.values()], np.float32)
     _, mask = cv2.findHomography(pa, pb, cv2.RANSAC, 3.0)
     return int(mask.sum()) if mask is not None else 0
 
@@ -167,7 +168,7 @@ def test_changed_scenes_still_give_features(variant: str) -> None:
 def test_matcher_rejects_a_many_to_one_collapse() -> None:
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    img = cv2.GaussianBlur(img, (5, 5), 0)
+    img = cast(UInt8Image, cv2.GaussianBlur(img, (5, 5), 0))  # cv2 types it MatLike
     f = _features(img)
     assert inliers(f, f) > 200
     blank = _features(np.full((480, 640, 3), 128, np.uint8))

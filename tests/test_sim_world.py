@@ -96,7 +96,7 @@ def test_warehouse_8_branches_loops_and_has_look_alike_rooms() -> None:
     styles = [r.style for r in w.rooms]
     twins = [s for s in set(styles) if styles.count(s) == 2]
     assert twins == ["brick"]
-    seeds = {p.room: set() for p in w.posters}
+    seeds: dict[str, set[int]] = {p.room: set() for p in w.posters}
     for p in w.posters:
         seeds[p.room].add(p.seed)
     assert seeds["dock-a"].isdisjoint(seeds["dock-b"])  # same style, different posters

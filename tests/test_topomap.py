@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -115,8 +117,8 @@ def test_save_and_load_round_trip(saved: TopoMap, tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["site"]  # no temporary folders left
 
 
-def _fields(img: MapImage) -> dict[str, object]:
-    return {f: getattr(img, f) for f in img.__slots__}  # type: ignore[attr-defined]
+def _fields(img: MapImage) -> dict[str, Any]:
+    return {f: getattr(img, f) for f in img.__slots__}
 
 
 def test_save_refuses_to_overwrite_unless_asked(saved: TopoMap, tmp_path: Path) -> None:
@@ -172,9 +174,12 @@ def test_roomnet_class_list_and_hashes_are_checked(saved: TopoMap, tmp_path: Pat
 # --------------------------------------------------------------------------------- corruption
 
 
-def _corrupt_json(root: Path, change: object) -> None:
+JsonEdit = Callable[[dict[str, Any]], object]  # an in-place change to map.json's document
+
+
+def _corrupt_json(root: Path, change: JsonEdit) -> None:
     doc = json.loads((root / MAP_FILE).read_text())
-    change(doc)  # type: ignore[operator]
+    change(doc)
     (root / MAP_FILE).write_text(json.dumps(doc))
 
 
@@ -239,6 +244,7 @@ def test_hash_mismatch_is_named(saved: TopoMap, tmp_path: Path) -> None:
 
     path = tmp_path / "site" / "images" / "img-0002.png"
     bgr = cv2.imread(str(path))
+    assert bgr is not None
     bgr[0, 0] = 255 - bgr[0, 0]  # one pixel changed: still a fine PNG, not the stored one
     cv2.imwrite(str(path), bgr)
     with pytest.raises(MapError, match=r"images/img-0002\.png: sha256 .* does not match map\.json"):
@@ -278,7 +284,7 @@ def test_unknown_room_in_an_edge_is_named(saved: TopoMap, tmp_path: Path) -> Non
         (lambda d: d["camera"].update(width=2.5), r"camera\.width: expected an integer"),
     ],
 )
-def test_every_inconsistency_is_named(saved: TopoMap, tmp_path: Path, change: object, message: str) -> None:
+def test_every_inconsistency_is_named(saved: TopoMap, tmp_path: Path, change: JsonEdit, message: str) -> None:
     _corrupt_json(tmp_path / "site", change)
     with pytest.raises(MapError, match=message) as err:
         load_map(tmp_path / "site")
@@ -408,6 +414,12 @@ def test_rename_room(saved: TopoMap, tmp_path: Path) -> None:
         rename_room(g, "attic", "x")
 
 
+def _approach_s(img: MapImage) -> float:
+    """A transit image's ``approach_s``, which merged edges keep."""
+    assert img.approach_s is not None, img.id
+    return img.approach_s
+
+
 def test_merge_rooms_joins_edges_and_drops_the_inner_ones(saved: TopoMap, tmp_path: Path) -> None:
     g = merge_rooms(saved.graph, "storage", "office", into="back")
     assert [r.name for r in g.rooms] == ["dock", "back", "packing"]
@@ -417,7 +429,7 @@ def test_merge_rooms_joins_edges_and_drops_the_inner_ones(saved: TopoMap, tmp_pa
     assert joined.crossings == 2 and sorted(joined.crossing_costs_s) == [8.0, 10.0]
     assert joined.cost_s == pytest.approx(9.0) and joined.cost_m == pytest.approx(4.5)
     assert len(joined.transit) == 6
-    approach = [g.images[i].approach_s for i in joined.transit]
+    approach = [_approach_s(g.images[i]) for i in joined.transit]
     assert approach == sorted(approach)  # pooled in approach order
     assert set(edges) == {
         ("dock", "back"),
