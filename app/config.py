@@ -150,7 +150,11 @@ class NavigatorConfig:
     transit_max: float = 0.5  # ... and RoomNet's transit probability is below this (not in a doorway)
     classify_cycles: int = 5  # classify -> plan after this many consecutive estimates of one room
     classify_timeout_s: float = 20.0  # no room known this long in classify -> lost (init_rotate again)
-    replan_cycles: int = 10  # a room off the plan this many consecutive estimates -> replan from it
+    replan_cycles: int = 10  # a room off the plan this many consecutive estimates -> replan from it ...
+    # A room changes only through a doorway: a run with none passed is a carried robot or a misread.
+    room_change_cycles: int = 150  # ... this many with no doorway scanned from doorway_grace_s before the run
+    doorway_grace_s: float = 10.0  # RoomNet's belief may turn this long after the doorway is passed
+    doorway_max_m: float = 1.9  # a doorway: echoes left and right of the robot at most this far apart
     left_room_grace_s: float = 15.0  # the room just left is on the plan this long into the next leg ...
     left_room_cycles: int = 30  # ... then this many consecutive estimates of it -> replan (a false "reached")
     leg_timeout_s: float = 180.0  # one target not reached in this long (interlock stops excluded) -> lost
@@ -301,6 +305,9 @@ POSITIVE: frozenset[str] = frozenset(
         "navigator.classify_cycles",
         "navigator.classify_timeout_s",
         "navigator.replan_cycles",
+        "navigator.room_change_cycles",
+        "navigator.doorway_grace_s",
+        "navigator.doorway_max_m",
         "navigator.left_room_grace_s",
         "navigator.left_room_cycles",
         "navigator.leg_timeout_s",

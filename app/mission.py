@@ -32,7 +32,7 @@ from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
 from app.navigator import Mode, NavCommand, Navigator, Observation, Target, TargetReport
 from app.odometry import OdomPose, WheelOdometry, wrap
-from app.openings import Opening, OpeningMemory, find_openings, through
+from app.openings import Opening, OpeningMemory, find_openings, in_passage, through
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear
@@ -140,6 +140,7 @@ class ControlLoop:
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
         self._vantage_deadline = 0.0
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
+        self._in_passage: bool | None = None  # the last scan shows a doorway-wide passage around the robot
         self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
         self._passed = False
         self._abandoned: dict[tuple[str, str], int] = {}  # doorway passes given up, per edge, this goal
@@ -330,9 +331,15 @@ class ControlLoop:
 
     def _observe_openings(self, pose: OdomPose) -> None:
         scan = self.lidar.latest()
-        if scan is None or scan.scan_number == self._last_scan:
+        if scan is None:
+            self._in_passage = None
+            return
+        if scan.scan_number == self._last_scan:
             return
         self._last_scan = scan.scan_number
+        # (the worlds' doors are 1.2-1.6 m wide; warehouse-4's packing table and rack stand 2.15 m apart)
+        self._in_passage = in_passage(scan_points(scan, self.cfg.safety.footprint, 2.0),
+                                      self.cfg.navigator.doorway_max_m)
         self.rear.add(scan, pose)
         self.openings.add(find_openings(scan, pose, self._scanner_x, self.openings.cfg), pose)
         if self._entry is not None:
@@ -534,6 +541,7 @@ class ControlLoop:
             safety_fault=self._scanner_fault(safety.reason),
             safety_stop=safety.state is SafetyState.STOPPED,
             looking_back=self._looking_back(pose),
+            doorway=self._in_passage,
             goal=self._pending.pop("goal", None),
             stop=bool(self._pending.pop("stop", False)),
             resume=bool(self._pending.pop("resume", False)),

@@ -111,6 +111,9 @@ class Observation:
     safety_fault: str | None = None
     safety_stop: bool = False
     looking_back: bool = False  # the camera faces the doorway the robot came in by (it sees the room left)
+    # The scanner sees a doorway-wide passage around the robot (``app.openings.in_passage``); None:
+    # not known (no scan), and a room off the plan needs only navigator.replan_cycles.
+    doorway: bool | None = None
     goal: Goal | None = None
     stop: bool = False
     resume: bool = False
@@ -285,7 +288,8 @@ TRANSITIONS: Final[list[dict[str, Any]]] = [
      "doc": "the policy's reached rule for the transit (v < 0 and m_s * C_t < C_o)"},
     {"trigger": "off_plan", "source": ["seek_transit", "approach_goal"], "dest": "replan",
      "conditions": ["off_the_plan"], "before": ["_place_at_evidence"],
-     "doc": "the belief names a room off the plan for navigator.replan_cycles (kidnapped, wrong door)"},
+     "doc": "the belief names a room off the plan for navigator.replan_cycles (kidnapped, wrong door); "
+            "room_change_cycles with no doorway passed"},
     {"trigger": "route_around", "source": "seek_transit", "dest": "replan",
      "conditions": ["doorway_blocked"], "before": ["_block_edge"],
      "doc": "the policy cannot pass the edge's doorway, and another way exists: Dijkstra without that edge"},
@@ -389,6 +393,9 @@ class Navigator:
         self._run_room: str | None = None  # consecutive confident estimates of one room
         self._run_len = 0
         self._run_p = 0.0
+        self._run_t0 = -math.inf  # when the current run began
+        self._doorway_known = False  # the control loop reports doorways (Observation.doorway)
+        self._doorway_t = -math.inf  # when the scanner last saw one around the robot
         self._yaw: float | None = None
         self._turned = 0.0  # rad turned since init_rotate began
         self._state_s = 0.0  # active seconds in the current state
@@ -457,7 +464,11 @@ class Navigator:
         elif room == self._run_room:
             self._run_len += 1
         else:
-            self._run_room, self._run_len = room, 1
+            self._run_room, self._run_len, self._run_t0 = room, 1, self._now
+        if obs.doorway is not None:
+            self._doorway_known = True
+            if obs.doorway:
+                self._doorway_t = self._now
         if est is not None and room is not None:
             self._run_p = float(est.belief[est.room])
         if obs.yaw is not None and math.isfinite(obs.yaw):
@@ -675,8 +686,17 @@ class Navigator:
             return False
         if room == self._left_room() and self._run_len < self.cfg.left_room_cycles:
             return False  # after the grace, longer than a look back through the door: still in it
+        through_door = self._doorway_t >= self._run_t0 - self.cfg.doorway_grace_s
+        if self._doorway_known and not through_door and self._run_len < self.cfg.room_change_cycles:
+            # No doorway passed since before the belief turned: RoomNet misreads the room (a box new
+            # to the scene filling the view: warehouse-4 obstacles episode 6 read storage for 9.7 s
+            # in packing and replanned off its goal), or the robot was carried; only a long run
+            # says which.
+            return False
         where = f"{self._target.name}" if self._target is not None else "the plan"
-        return self._because(f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles, off {where}")
+        door = "" if through_door or not self._doorway_known else ", no doorway passed"
+        run = f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles"
+        return self._because(f"{run}, off {where}{door}")
 
     def doorway_blocked(self) -> bool:
         report = self._report()

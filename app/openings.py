@@ -24,7 +24,7 @@ import numpy.typing as npt
 from app.odometry import OdomPose
 from hal.types import Scan
 
-__all__ = ["Opening", "OpeningConfig", "OpeningMemory", "find_openings", "through"]
+__all__ = ["Opening", "OpeningConfig", "OpeningMemory", "find_openings", "in_passage", "through"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -318,3 +318,19 @@ def through(pose: OdomPose, o: Opening, k: Opening) -> bool:
     s = (rx * ty - ry * tx) / den
     u = (rx * dy - ry * dx) / den
     return 0.05 < s < 0.95 and abs(u) <= 0.5 * k.width
+
+
+PASSAGE_BAND_M = 0.4  # echoes this far ahead of or behind the axle count as beside the robot
+
+
+def in_passage(points: npt.NDArray[np.float64], max_width_m: float, band_m: float = PASSAGE_BAND_M) -> bool:
+    """The robot stands in a passage no wider than ``max_width_m`` (a doorway, or a gap between
+    boxes): echoes on both sides within ``band_m`` of the axle, the nearest left and the nearest
+    right no farther apart than that. ``points`` are scan echoes in the axle frame (x ahead, y
+    left). The navigator takes it for a doorway passed (a room can change only through one)."""
+    beside = points[np.abs(points[:, 0]) <= band_m]
+    left = beside[beside[:, 1] > 0.0, 1]
+    right = beside[beside[:, 1] < 0.0, 1]
+    if left.size == 0 or right.size == 0:
+        return False
+    return float(left.min() - right.max()) <= max_width_m

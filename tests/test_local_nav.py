@@ -11,12 +11,12 @@ import math
 import pytest
 from test_avoidance import ray_cast
 
-from app.avoidance import field_guard
-from app.config import AvoidanceConfig, FootprintConfig
+from app.avoidance import field_guard, scan_points
+from app.config import AvoidanceConfig, FootprintConfig, NavigatorConfig
 from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.matching import FeatureMatcher
 from app.odometry import OdomPose, WheelOdometry, wrap
-from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, through
+from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, in_passage, through
 from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase, opening_for_bearing
 from hal.diffdrive import DiffDrive
 from hal.types import DrivePowerState, DriveStatus, Twist, WheelState
@@ -119,6 +119,34 @@ def test_an_excluded_opening_is_never_a_candidate_nor_hides_what_is_seen_through
     assert [round(o.x, 1) for o in mem.candidates(here)] == [6.0]
     chosen = opening_for_bearing(here, mem, 0.0, SeekConfig())
     assert chosen is not None and chosen.x == pytest.approx(6.05)
+
+
+@pytest.mark.parametrize(
+    ("pose", "inside"),
+    [
+        ((6.05, 2.6, 0.0), True),  # in the doorway, on its axis
+        ((6.0, 2.4, 0.3), True),  # in it, off-centre and turned
+        ((5.85, 2.8, -0.2), True),  # entering it
+        ((3.0, 2.6, 0.0), False),  # in the room, 3 m short of it
+        ((8.5, 2.6, 0.0), False),  # 2.5 m past it
+    ],
+)
+def test_the_robot_is_in_a_passage_only_between_the_jambs(
+    pose: tuple[float, float, float], inside: bool
+) -> None:
+    # The navigator takes this for a doorway passed: a room changes only through one.
+    points = scan_points(ray_cast(pose, WALLS), FP, 2.0)
+    assert in_passage(points, NavigatorConfig().doorway_max_m) is inside
+
+
+@pytest.mark.parametrize(("offset", "yaw"), [(0.0, 0.0), (-0.3, 0.2), (0.3, -0.3), (-0.4, 0.0)])
+def test_every_crossing_of_the_doorway_is_seen_as_a_passage(offset: float, yaw: float) -> None:
+    # Straight through the doorway, 3 cm between scans (0.3 m/s at 10 Hz): seen for >= 0.3 m of it.
+    xs = [4.5 + 0.03 * i for i in range(120)]
+    poses = [(x, DOOR[1] + offset + (x - DOOR[0]) * math.tan(yaw), yaw) for x in xs]
+    width = NavigatorConfig().doorway_max_m
+    seen = [p[0] for p in poses if in_passage(scan_points(ray_cast(p, WALLS), FP, 2.0), width)]
+    assert len(seen) >= 10 and min(seen) < DOOR[0] < max(seen), seen
 
 
 def test_no_opening_in_a_closed_room_or_a_gap_too_narrow_for_the_robot() -> None:
