@@ -396,6 +396,7 @@ class Navigator:
         self._run_t0 = -math.inf  # when the current run began
         self._doorway_known = False  # the control loop reports doorways (Observation.doorway)
         self._doorway_t = -math.inf  # when the scanner last saw one around the robot
+        self._entered = False  # the robot's room was entered through a transit reached (not classify)
         self._yaw: float | None = None
         self._turned = 0.0  # rad turned since init_rotate began
         self._state_s = 0.0  # active seconds in the current state
@@ -539,6 +540,7 @@ class Navigator:
 
     def _place_at_evidence(self) -> None:
         self._room = self._run_room
+        self._entered = False  # RoomNet's word for where the robot is, no doorway passed into it
 
     def _adopt_plan(self) -> None:
         plan = self._plan_for(self._plan_from())
@@ -550,6 +552,7 @@ class Navigator:
 
     def on_enter_init_rotate(self) -> None:
         self._turned = 0.0
+        self._entered = False
         self._plan, self._target, self._leg = (), None, 0
 
     def on_enter_seek_transit(self) -> None:
@@ -558,6 +561,7 @@ class Navigator:
 
     def on_enter_reached(self) -> None:
         self._room = self._plan[self._leg].dst
+        self._entered = True  # through the transit's doorway, by the policy's reached rule
         self._leg += 1
         self._lost_count = 0
 
@@ -684,17 +688,20 @@ class Navigator:
         room = self._run_room
         if room is None or self._run_len < self.cfg.replan_cycles or room in self._on_plan_rooms():
             return False
-        if room == self._left_room() and self._run_len < self.cfg.left_room_cycles:
-            return False  # after the grace, longer than a look back through the door: still in it
         through_door = self._doorway_t >= self._run_t0 - self.cfg.doorway_grace_s
-        if self._doorway_known and not through_door and self._run_len < self.cfg.room_change_cycles:
-            # No doorway passed since before the belief turned: RoomNet misreads the room (a box new
-            # to the scene filling the view: warehouse-4 obstacles episode 6 read storage for 9.7 s
-            # in packing and replanned off its goal), or the robot was carried; only a long run
-            # says which.
+        gated = self._doorway_known and self._entered and not through_door
+        if room == self._left_room():
+            if self._run_len < self.cfg.left_room_cycles:
+                return False  # after the grace, longer than a look back through the door: still in it
+        elif gated and self._run_len < self.cfg.room_change_cycles:
+            # In a room the robot entered through a doorway, and no doorway passed since before the
+            # belief turned: RoomNet misreads the room (a box new to the scene filling the view:
+            # warehouse-4 obstacles episode 6 read storage for 9.7 s in packing and replanned off
+            # its goal), or the robot was carried; only a long run says which. (A room known from
+            # classify alone is RoomNet's word against RoomNet's: corrected at replan_cycles.)
             return False
         where = f"{self._target.name}" if self._target is not None else "the plan"
-        door = "" if through_door or not self._doorway_known else ", no doorway passed"
+        door = ", no doorway passed" if gated and room != self._left_room() else ""
         run = f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles"
         return self._because(f"{run}, off {where}{door}")
 

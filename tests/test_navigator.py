@@ -414,43 +414,48 @@ def test_kidnapped_into_a_room_off_the_plan_replans_from_that_room() -> None:
 
 
 def test_a_room_changes_through_a_doorway_else_only_a_long_run_replans() -> None:
-    """With the scanner's doorway report (Observation.doorway), a run off the plan with no doorway
-    passed since doorway_grace_s before it began is a misread until room_change_cycles (or a
-    carried robot after that); with a doorway just passed, replan_cycles suffice as before."""
+    """With the scanner's doorway report (Observation.doorway): in a room entered through a
+    transit, a run off the plan with no doorway passed since doorway_grace_s before it began is a
+    misread until room_change_cycles (a carried robot after that); with a doorway just passed,
+    replan_cycles suffice as before, and so they do for a room known from classify alone."""
     cfg = replace(CFG, room_change_cycles=12, doorway_grace_s=1.0)
-    sim = Sim(cfg)
-    sim.to_seek("dock")
-    for _ in range(20):
-        sim.tick(estimate=estimate("dock"), doorway=False)  # the scanner sees no doorway around it
+
+    def in_the_aisle(doorway_at: int | None) -> Sim:
+        """Through dock->aisle (entered the aisle), then 3 s in it; a doorway scanned at that tick."""
+        sim = Sim(cfg)
+        sim.to_seek("dock")
+        sim.reach("dock")
+        for i in range(30):
+            sim.tick(estimate=estimate("aisle"), doorway=i == doorway_at)
+        assert sim.state == "seek_transit" and str(sim.nav.status.plan[sim.nav.status.leg]) == "aisle->office"
+        return sim
+
+    sim = in_the_aisle(None)
     for i in range(cfg.room_change_cycles - 1):
         sim.tick(estimate=estimate("storage"), doorway=False)
-        assert sim.state == "seek_transit" and str(sim.nav.status.plan[0]) == "dock->aisle", i
+        assert str(sim.nav.status.plan[sim.nav.status.leg]) == "aisle->office", f"replanned after {i + 1}"
     sim.tick(estimate=estimate("storage"), doorway=False)
     assert str(sim.nav.status.plan[0]) == "storage->aisle"
     replan = [r for r in sim.nav.history if r.dest == "replan"][-1]
     assert "for 12 cycles" in replan.reason and "no doorway passed" in replan.reason
 
-    through = Sim(cfg)
-    through.to_seek("dock")
-    for _ in range(20):
-        through.tick(estimate=estimate("dock"), doorway=False)
-    through.tick(estimate=estimate("dock"), doorway=True)  # a doorway passed, just before the run
-    for _ in range(5):
-        through.tick(estimate=estimate("dock"), doorway=False)
+    through = in_the_aisle(25)  # a doorway passed 0.5 s before the run
     for _ in range(cfg.replan_cycles):
         through.tick(estimate=estimate("storage"), doorway=False)
     assert str(through.nav.status.plan[0]) == "storage->aisle"
     replan = [r for r in through.nav.history if r.dest == "replan"][-1]
     assert "no doorway passed" not in replan.reason
 
-    stale = Sim(cfg)  # a doorway long before the run (more than the grace) does not count
-    stale.to_seek("dock")
-    stale.tick(estimate=estimate("dock"), doorway=True)
-    for _ in range(20):
-        stale.tick(estimate=estimate("dock"), doorway=False)
+    stale = in_the_aisle(5)  # 2.5 s before the run: more than the grace
     for _ in range(cfg.replan_cycles):
         stale.tick(estimate=estimate("storage"), doorway=False)
-    assert str(stale.nav.status.plan[0]) == "dock->aisle"
+    assert str(stale.nav.status.plan[stale.nav.status.leg]) == "aisle->office"
+
+    classified = Sim(cfg)  # the start room is RoomNet's word only: corrected as fast as before
+    classified.to_seek("dock")
+    for _ in range(cfg.replan_cycles):
+        classified.tick(estimate=estimate("storage"), doorway=False)
+    assert str(classified.nav.status.plan[0]) == "storage->aisle"
 
 
 def test_replan_needs_consistent_confident_evidence() -> None:
