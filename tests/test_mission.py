@@ -146,10 +146,16 @@ def test_a_search_turn_does_not_swing_the_rear_into_the_wall_it_cannot_see() -> 
     """warehouse-8, base episode 17 (dock-b -> storage), with the 2026-12-22 search: at 204.7 s
     and 218 s a search turn in place beside the aisle's south wall touched it with a rear corner,
     which the front-mounted scanner cannot see. A turn in place now keeps the footprint clear of
-    the echoes remembered on the way, as the stuck recovery's moves do."""
+    the echoes remembered on the way, as the stuck recovery's moves do.
+
+    Since the recovery rounds and the doorway rule (2026-12-22, 80bed73 and afa6c1c) the episode
+    no longer comes to that wall at 204 s, and no turn is refused in its first 230 s: this is now
+    a whole-episode check of no contact beside the aisle's walls. The check itself is
+    tests/test_rear_memory.py::test_a_wall_close_alongside_forbids_turning_onto_it_not_moving_along_or_away."""
     _, result, logs = replay_episode("warehouse-8", 17, max_time_s=230.0)
-    assert any(e["event"] == "turn_refused_rear" for e in logs), "no turn was refused (the case moved)"
     assert result.collisions == 0
+    reached = [e for e in logs if e["event"] == "nav_transition" and e.get("dest") == "reached"]
+    assert reached, "no doorway passed in 230 s"
 
 
 def test_a_stuck_recovery_round_is_finished_once_begun() -> None:
