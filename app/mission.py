@@ -40,7 +40,7 @@ from app.safety import SafetyInterlock, SafetyState
 from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
 from hal.diffdrive import DiffDrive
-from hal.types import Camera, Frame, HalTimeout, Lidar, Twist
+from hal.types import Camera, FloatArray, Frame, HalTimeout, Lidar, Scan, Twist
 
 if TYPE_CHECKING:
     from hal.sim.geometry import Pose2D
@@ -141,6 +141,7 @@ class ControlLoop:
         self._vantage_deadline = 0.0
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
         self._in_passage: bool | None = None  # the last scan shows a doorway-wide passage around the robot
+        self._near: tuple[int, FloatArray] | None = None  # (scan number, its echoes within 2 m)
         self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
         self._passed = False
         self._abandoned: dict[tuple[str, str], int] = {}  # doorway passes given up, per edge, this goal
@@ -338,8 +339,7 @@ class ControlLoop:
             return
         self._last_scan = scan.scan_number
         # (the worlds' doors are 1.2-1.6 m wide; warehouse-4's packing table and rack stand 2.15 m apart)
-        self._in_passage = in_passage(scan_points(scan, self.cfg.safety.footprint, 2.0),
-                                      self.cfg.navigator.doorway_max_m)
+        self._in_passage = in_passage(self._near_echoes(scan), self.cfg.navigator.doorway_max_m)
         self.rear.add(scan, pose)
         self.openings.add(find_openings(scan, pose, self._scanner_x, self.openings.cfg), pose)
         if self._entry is not None:
@@ -688,13 +688,20 @@ class ControlLoop:
             return Twist(v, steer(match, self.cfg.policy))
         return visual_twist(match, decision, self.cfg.policy)
 
+    def _near_echoes(self, scan: Scan) -> FloatArray:
+        """The scan's echoes within 2 m, in the axle frame, computed once per scan: the passage
+        test and every recovery move and turn check of the cycle read them."""
+        if self._near is None or self._near[0] != scan.scan_number:
+            self._near = (scan.scan_number, scan_points(scan, self.cfg.safety.footprint, 2.0))
+        return self._near[1]
+
     def _recovery_clear(self, twist: Twist) -> bool:
         """A stuck recovery's move (reversing, turning in place) keeps the footprint off what the
         scanner sees now and what it saw on the way here (the rear it cannot see now)."""
         pts = self.rear.points(self.odometry.pose)
         scan = self.lidar.latest()
         if scan is not None:
-            pts = np.concatenate((pts, scan_points(scan, self.cfg.safety.footprint, 2.0)))
+            pts = np.concatenate((pts, self._near_echoes(scan)))
         return motion_clear(pts, twist.linear, twist.angular, RECOVERY_HORIZON_S, self.cfg.safety.footprint)
 
     def _unstick(self, desired: Twist, twist: Twist) -> Twist:

@@ -394,7 +394,6 @@ class Navigator:
         self._run_len = 0
         self._run_p = 0.0
         self._run_t0 = -math.inf  # when the current run began
-        self._doorway_known = False  # the control loop reports doorways (Observation.doorway)
         self._doorway_t = -math.inf  # when the scanner last saw one around the robot
         self._entered = False  # the robot's room was entered through a transit reached (not classify)
         self._yaw: float | None = None
@@ -466,10 +465,8 @@ class Navigator:
             self._run_len += 1
         else:
             self._run_room, self._run_len, self._run_t0 = room, 1, self._now
-        if obs.doorway is not None:
-            self._doorway_known = True
-            if obs.doorway:
-                self._doorway_t = self._now
+        if obs.doorway:
+            self._doorway_t = self._now
         if est is not None and room is not None:
             self._run_p = float(est.belief[est.room])
         if obs.yaw is not None and math.isfinite(obs.yaw):
@@ -688,12 +685,13 @@ class Navigator:
         room = self._run_room
         if room is None or self._run_len < self.cfg.replan_cycles or room in self._on_plan_rooms():
             return False
+        left = room == self._left_room()
+        if left and self._run_len < self.cfg.left_room_cycles:
+            return False  # after the grace, longer than a look back through the door: still in it
         through_door = self._doorway_t >= self._run_t0 - self.cfg.doorway_grace_s
-        gated = self._doorway_known and self._entered and not through_door
-        if room == self._left_room():
-            if self._run_len < self.cfg.left_room_cycles:
-                return False  # after the grace, longer than a look back through the door: still in it
-        elif gated and self._run_len < self.cfg.room_change_cycles:
+        reported = self._obs.doorway is not None  # the control loop reports doorways
+        gated = reported and self._entered and not left and not through_door
+        if gated and self._run_len < self.cfg.room_change_cycles:
             # In a room the robot entered through a doorway, and no doorway passed since before the
             # belief turned: RoomNet misreads the room (a box new to the scene filling the view:
             # warehouse-4 obstacles episode 6 read storage for 9.7 s in packing and replanned off
@@ -701,7 +699,7 @@ class Navigator:
             # classify alone is RoomNet's word against RoomNet's: corrected at replan_cycles.)
             return False
         where = f"{self._target.name}" if self._target is not None else "the plan"
-        door = ", no doorway passed" if gated and room != self._left_room() else ""
+        door = ", no doorway passed" if gated else ""
         run = f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles"
         return self._because(f"{run}, off {where}{door}")
 
