@@ -16,6 +16,12 @@
        heading_weight * |w - w_ref| / max_turn  +  speed_weight * |v - v_ref| / max_speed
        + clearance_weight * max(0, 1 - clearance / clearance_good_m)
 
+   where ``clearance`` is the least, over the curve's first ``open_m``, of the gap to the nearest
+   scan point plus ``clearance_credit_per_m`` for each metre from here it lies on the curve: the robot
+   steers again every step, so a point far down the curve matters less than one beside it. Without
+   the credit a point 1.5 m ahead rated every way forward dearer than standing still, and the robot
+   stood in front of an open doorway (warehouse-4 base episode 19: 20 s at a time).
+
 So with nothing near, the visual twist is returned unchanged; a box ahead is passed on the side
 that costs least heading, and the visual heading takes over again once its corridor is open.
 No reversing: the scanner cannot see behind the robot. Nothing admissible -> zero twist with
@@ -198,13 +204,24 @@ def avoid(
     v, w = _candidates(ref, current, max_v, cfg)
 
     ok, now_clear = _admissible(points, v, w, cfg, footprint)
+    # Only twists the field guard lets through, where there are any: a twist it cuts to nothing
+    # left the robot standing while an admissible one turned away (warehouse-4 base episode 19).
+    # (Standing always keeps the field clear: it does not count.)
+    in_field = ok & _field_clear(points, v, w, cfg, footprint)
+    if (in_field & ((v > 1e-9) | (np.abs(w) > 1e-9))).any():
+        ok = in_field
     if not ok.any():
         return AvoidanceResult(Twist(0.0, 0.0), now_clear, True, True, 0, heading)
-    clear = _path_clearance(points, v, w, cfg, footprint)
+    clear, credited = _path_clearance(points, v, w, cfg, footprint)
+    # Speed short of the reference as far as the window reaches: from standing the window ends at
+    # 0.05 m/s, and measured against the reference itself a creep saved too little over standing
+    # for any curve that passes near something (the robot stood before an open doorway).
+    v_reach = float(np.clip(ref.linear, v.min(), v.max()))
+    short = np.where(v > 1e-9, np.abs(v - v_reach), max(ref.linear, 0.0))  # standing gives up all of it
     cost = (
         cfg.heading_weight * np.abs(w - ref.angular) / max(max_w, 1e-6)
-        + cfg.speed_weight * np.abs(v - ref.linear) / max(max_v, 1e-6)
-        + cfg.clearance_weight * np.maximum(0.0, 1.0 - clear / cfg.clearance_good_m)
+        + cfg.speed_weight * short / max(max_v, 1e-6)
+        + cfg.clearance_weight * np.maximum(0.0, 1.0 - credited / cfg.clearance_good_m)
     )
     best = int(np.argmin(np.where(ok, cost, np.inf)))
     twist = Twist(float(v[best]), float(w[best]))
@@ -235,12 +252,17 @@ def _admissible(
 
 def _path_clearance(
     points: FloatArray, v: FloatArray, w: FloatArray, cfg: AvoidanceConfig, fp: FootprintConfig
-) -> FloatArray:
-    """Nearest point along each candidate's curve over one path length (open_m), whatever its speed:
-    a slow twist is not rated clearer than a fast one on the same curve. Turns in place over the horizon."""
+) -> tuple[FloatArray, FloatArray]:
+    """Nearest point along each candidate's curve over one path length (open_m), whatever its speed
+    (a slow twist is not rated clearer than a fast one on the same curve; turns in place over the
+    horizon): the raw gap, and the gap credited with clearance_credit_per_m per metre down the curve."""
     u = np.linspace(0.0, 1.0, _PATH_SAMPLES)
-    span = np.where(v > 1e-9, cfg.open_m / np.maximum(v, 1e-9), cfg.horizon_s)
-    return _clearance(points, v, w, span[:, None] * u[None, :], fp).min(axis=1)
+    times = np.where(v > 1e-9, cfg.open_m / np.maximum(v, 1e-9), cfg.horizon_s)[:, None] * u[None, :]
+    gap = _clearance(points, v, w, times, fp)
+    # Credit by the distance from here, not the arc length: a tight spiral stays where it is.
+    x, y, _ = rollout_poses(v, w, times)
+    credited = gap + cfg.clearance_credit_per_m * np.hypot(x, y)
+    return gap.min(axis=1), credited.min(axis=1)
 
 
 def _clearance(
@@ -276,32 +298,39 @@ def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: Footp
     """
     if twist.linear == 0.0 and twist.angular == 0.0:
         return twist
-    x0 = footprint.scanner_x_m
-    x1 = x0 + cfg.field_front_m + cfg.field_margin_m
+    x1 = footprint.scanner_x_m + cfg.field_front_m + cfg.field_margin_m
     half = cfg.field_half_width_m + cfg.field_margin_m
     reach = math.hypot(x1, half) + abs(twist.linear) * cfg.guard_horizon_s + 0.1
     pts = scan_points(scan, footprint, reach, thin=_THIN_BEAMS)
-    if pts.shape[0] == 0:
-        return twist
+    scales = np.array([1.0, 0.5])
+    clear = _field_clear(pts, twist.linear * scales, twist.angular * scales, cfg, footprint)
+    for scale, ok in zip(scales, clear, strict=True):
+        if ok:
+            return Twist(twist.linear * float(scale), twist.angular * float(scale))
+    return Twist(0.0, 0.0)
+
+
+def _field_clear(
+    points: FloatArray, v: FloatArray, w: FloatArray, cfg: AvoidanceConfig, fp: FootprintConfig
+) -> npt.NDArray[np.bool_]:
+    """Which twists keep every echo not yet inside the protective field (grown by field_margin_m)
+    out of it over the next guard_horizon_s."""
+    x0 = fp.scanner_x_m
+    x1 = x0 + cfg.field_front_m + cfg.field_margin_m
+    half = cfg.field_half_width_m + cfg.field_margin_m
 
     def inside(px: FloatArray, py: FloatArray) -> npt.NDArray[np.bool_]:
         return (px >= x0) & (px <= x1) & (np.abs(py) <= half)
 
-    fresh = ~inside(pts[:, 0], pts[:, 1])
-    pts = pts[fresh]
+    pts = points[~inside(points[:, 0], points[:, 1])] if points.shape[0] else points
+    if pts.shape[0] == 0:
+        return np.ones(v.shape[0], dtype=bool)
     steps = max(1, round(cfg.guard_horizon_s / cfg.step_s))
     times = np.linspace(cfg.step_s, cfg.guard_horizon_s, steps)
-    for scale in (1.0, 0.5):
-        v = np.array([twist.linear * scale])
-        w = np.array([twist.angular * scale])
-        xs, ys, yaws = rollout_poses(v, w, times)
-        ok = True
-        for x, y, yaw in zip(xs[0], ys[0], yaws[0], strict=True):
-            c, s = math.cos(yaw), math.sin(yaw)
-            dx, dy = pts[:, 0] - x, pts[:, 1] - y
-            if inside(c * dx + s * dy, -s * dx + c * dy).any():
-                ok = False
-                break
-        if ok:
-            return Twist(twist.linear * scale, twist.angular * scale)
-    return Twist(0.0, 0.0)
+    x, y, yaw = rollout_poses(v, w, times)
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    dx = pts[:, 0][None, None, :] - x[..., None]
+    dy = pts[:, 1][None, None, :] - y[..., None]
+    hit = np.asarray(inside(c * dx + s * dy, -s * dx + c * dy).any(axis=(1, 2)), dtype=bool)
+    clear: npt.NDArray[np.bool_] = ~hit
+    return clear

@@ -66,6 +66,7 @@ class AvoidanceConfig:
     w_samples: int = 11  # candidate turn rates across the window
     clearance_m: float = 0.05  # the footprint grown by this may not touch a scan point
     clearance_good_m: float = 0.5  # clearance beyond this earns no more reward
+    clearance_credit_per_m: float = 0.3  # a scan point counts this much clearer per metre down the curve
     heading_weight: float = 1.0  # cost of |w - w_visual| / max turn rate
     speed_weight: float = 0.5  # cost of |v - v_visual| / max speed
     clearance_weight: float = 1.0  # cost of clearance short of clearance_good_m
@@ -519,6 +520,8 @@ def _check_navigation_keys(cfg: Config) -> None:
     for key in ("stop_margin_m", "side_margin_m", "zone_hysteresis_m", "max_reverse_m_s"):
         if getattr(cfg.safety, key) < 0:
             raise ConfigError(f"safety.{key} must not be negative")
+    if p.avoidance.clearance_credit_per_m < 0:
+        raise ConfigError("policy.avoidance.clearance_credit_per_m must not be negative")
     n = cfg.navigator
     for key in ("belief_min", "transit_max", "goal_m_s_min"):
         if not 0 < getattr(n, key) <= 1:

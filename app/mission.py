@@ -36,7 +36,7 @@ from app.openings import Opening, OpeningMemory, find_openings, in_passage, thro
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear
-from app.safety import SafetyInterlock, SafetyState
+from app.safety import SafetyInterlock, SafetyState, turning_radius
 from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
 from hal.diffdrive import DiffDrive
@@ -55,6 +55,7 @@ BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
 VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a search vantage point is
 #                      given up after two rounds of that recovery (10 s)
+MAKE_ROOM_M = 0.3  # a turn in place the field refuses: back off at most this far to make room for it
 RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
 ENTRY_BEHIND_M = 0.5  # search vantage points must lie this far ahead of the entry doorway's plane
@@ -164,6 +165,8 @@ class ControlLoop:
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
         self._turn_refused = False  # the last cycle's turn in place would swing into a remembered echo
+        self._room_from: tuple[float, float] | None = None  # where backing off for a refused turn began
+        self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -517,6 +520,7 @@ class ControlLoop:
         self._last_cycle = now
         t_drive = time.perf_counter()
         safety = self.drive.poll(now) if self.lockstep else self.drive.status(now)
+        self._turn_in_place = safety.turn_in_place
         wheels = self.drive.update(now)
         self._reset_faults(now, wheels.fault)
         pose = self.odometry.update(wheels)
@@ -635,7 +639,10 @@ class ControlLoop:
         if desired.linear > 0 and not in_doorway:
             result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
             twist, self._open_heading = result.twist, result.heading_rad
-        twist = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+        guarded = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+        twist = self._make_room(twist, guarded)
+        if not self._turn_in_place:
+            twist = self._arc_for_turn(scan, twist)
         # A turn in place swings the rear corners through floor the front-mounted scanner cannot
         # see now (warehouse-8 base episode 17: a search turn beside the aisle's wall touched it
         # twice). The echoes remembered on the way here must stay clear of it too; else stand, and
@@ -646,6 +653,39 @@ class ControlLoop:
             log.info("turn_refused_rear", angular=round(twist.angular, 2))
         self._turn_refused = refused
         return self._unstick(desired, Twist() if refused else twist)
+
+    def _arc_for_turn(self, scan: Scan, twist: Twist) -> Twist:
+        """While an echo is inside the turning radius (a jamb beside the robot in a doorway) the
+        interlock lets no turn in place through, only arcs no tighter than that radius. A turn
+        becomes the tightest such arc forward, where avoidance and the field guard admit one; and
+        every twist is cut as the interlock would cut it, so that what the stuck detector sees is
+        what reaches the wheels (warehouse-4 base episode 19 stood 120 s in a doorway, commanding
+        a turn the interlock held at zero)."""
+        ac, fp = self.cfg.policy.avoidance, self.cfg.safety.footprint
+        radius = turning_radius(self.cfg.safety)
+        if twist.linear == 0.0 and twist.angular != 0.0:
+            w = twist.angular
+            arc = Twist(min(abs(w) * radius, self.cfg.policy.max_speed_m_s), w)
+            twist = field_guard(scan, avoid(scan, arc, self._twist, ac, fp).twist, ac, fp)
+            if twist.linear == 0.0:
+                # No way forward: the same turn on a slow arc backwards, checked against what the
+                # scanner saw behind (it cannot see there now).
+                back = -0.5 * self.cfg.safety.max_reverse_m_s
+                arc = Twist(back, math.copysign(abs(back) / radius, w))  # the heading turns the same way
+                twist = arc if self._recovery_clear(arc) else Twist()
+        w_max = abs(twist.linear) / radius
+        if abs(twist.angular) > w_max:
+            twist = Twist(twist.linear, math.copysign(w_max, twist.angular))
+        return twist
+
+    def _make_room(self, turn: Twist, guarded: Twist) -> Twist:
+        """A turn in place the field guard refuses: back off to make room for it (see make_room)."""
+        back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+        p = self.odometry.pose
+        twist, self._room_from = make_room(
+            turn, guarded, (p.x, p.y), self._room_from, back, lambda: self._recovery_clear(back)
+        )
+        return twist
 
     def _policy_twist(self, cmd: NavCommand, match: MatchResult | None, extras: Any) -> Twist:
         if cmd.twist is not None:
@@ -738,6 +778,36 @@ class ControlLoop:
                 return turns[1]  # both turns swing the field onto something: the other way, as before
             return Twist()  # a turn either way would touch: stand (the leg's time-out takes over)
         return twist
+
+
+def make_room(
+    turn: Twist,
+    guarded: Twist,
+    at: tuple[float, float],
+    since: tuple[float, float] | None,
+    back: Twist,
+    back_clear: Callable[[], bool],
+) -> tuple[Twist, tuple[float, float] | None]:
+    """The twist for a cycle whose command ``turn`` the field guard made ``guarded``, and where the
+    backing off for refused turns began (None: not backing off).
+
+    A turn in place the field guard refuses (the protective field would sweep onto a corner beside
+    the robot) is made room for: back off slowly (``back``, if ``back_clear``) until the turn is let
+    through, up to MAKE_ROOM_M from where the backing began. The field's corners sweep a circle of
+    about 0.9 m around the axle, so a few centimetres free it (warehouse-4 base episode 19 stood
+    15 s in front of a jamb, its turn toward the doorway refused, until the stuck recovery's
+    back-off); beyond that the stuck recovery takes over. A turn let through, or a robot gone
+    2 * MAKE_ROOM_M away, ends it."""
+    if since is not None and (guarded.angular != 0.0 or math.dist(at, since) > 2 * MAKE_ROOM_M):
+        since = None
+    refused = turn.linear == 0.0 and turn.angular != 0.0 and guarded == Twist()
+    if not refused:
+        return guarded, since
+    if since is None:
+        since = at
+    if math.dist(at, since) >= MAKE_ROOM_M or not back_clear():
+        return guarded, since
+    return back, since
 
 
 def next_stuck_count(count: int, *, wants: bool, standing: bool) -> int:

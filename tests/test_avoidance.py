@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from app.avoidance import avoid, rect_distance, rollout_poses, scan_points
+from app.avoidance import avoid, field_guard, rect_distance, rollout_poses, scan_points
 from app.config import AvoidanceConfig, FootprintConfig
 from hal.sick_s300 import BEAMS, MAX_RANGE_M, beam_angles
 from hal.types import Scan, Twist
@@ -134,6 +134,29 @@ def test_a_box_beside_the_path_is_ignored() -> None:
     box = [(1.5, 0.7, 2.0, 1.2)]
     path, _ = drive(box, 6.0)
     assert max(abs(p[1]) for p in path) < 0.05  # a nudge away for clearance, no detour
+
+
+@pytest.mark.parametrize("x0", [1.6, 2.0])
+def test_a_doorway_ahead_is_driven_into_not_stood_before(x0: float) -> None:
+    # A 1 m doorway for the 0.5 m robot, its jambs x0 ahead: every curve into it passes a jamb
+    # closer than clearance_good_m at the far end of its path. Rated as if that were beside the
+    # robot, standing looked cheaper than creeping on and the robot stood (or veered off).
+    jambs = [(x0, 0.5, x0 + 0.3, 1.5), (x0, -1.5, x0 + 0.3, -0.5)]
+    path, _ = drive(jambs, 8.0)
+    assert path[-1][0] > x0 + 0.3, "did not pass the doorway"
+    assert max(abs(p[1]) for p in path) < 0.05
+    assert min(footprint_gap(p, jambs) for p in path) > 0.2
+
+
+def test_picks_a_twist_the_field_guard_lets_through() -> None:
+    # A pillar front-left, outside the protective field but inside its sweep, and the visual
+    # heading turns left: from standing, the cheapest twist was a turn onto the pillar that the
+    # field guard then cut to nothing; the window now picks among those the guard lets through.
+    pillar = [(0.55, 0.45, 0.75, 0.65)]
+    scan = ray_cast((0.0, 0.0, 0.0), pillar)
+    result = avoid(scan, Twist(0.3, 0.6), Twist(0.0, 0.0), CFG, FP)
+    assert result.twist != Twist(0.0, 0.0)
+    assert field_guard(scan, result.twist, CFG, FP) == result.twist
 
 
 def test_never_drives_into_a_box_it_is_already_close_to() -> None:

@@ -19,6 +19,7 @@ from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_imag
 from app.eval_missions import Episode
 from app.mission import MissionResult, run_sim_mission
 from hal.sim.geometry import Pose2D
+from hal.types import Twist
 
 
 def test_mission_rotates_classifies_the_start_room_and_plans() -> None:
@@ -156,6 +157,28 @@ def test_a_search_turn_does_not_swing_the_rear_into_the_wall_it_cannot_see() -> 
     assert result.collisions == 0
     reached = [e for e in logs if e["event"] == "nav_transition" and e.get("dest") == "reached"]
     assert reached, "no doorway passed in 230 s"
+
+
+def test_a_turn_the_field_refuses_is_made_room_for_by_backing_off() -> None:
+    """A turn in place cut to nothing by the field guard: back off, at most MAKE_ROOM_M, and only
+    where the rear is clear; a turn let through ends it, and so does moving on."""
+    from app.mission import MAKE_ROOM_M, make_room
+
+    turn, stop, back = Twist(0.0, 0.6), Twist(0.0, 0.0), Twist(-0.05, 0.0)
+    clear, blocked = (lambda: True), (lambda: False)
+    twist, since = make_room(turn, stop, (1.0, 2.0), None, back, clear)
+    assert twist == back and since == (1.0, 2.0)  # refused: back off, from here
+    twist, since = make_room(turn, stop, (0.9, 2.0), since, back, clear)
+    assert twist == back and since == (1.0, 2.0)
+    far = (1.0 - MAKE_ROOM_M, 2.0)
+    assert make_room(turn, stop, far, since, back, clear) == (stop, since)  # backed far enough
+    assert make_room(turn, stop, (1.0, 2.0), None, back, blocked) == (stop, (1.0, 2.0))  # rear not clear
+    assert make_room(turn, turn, (0.9, 2.0), since, back, clear) == (turn, None)  # let through: done
+    forward = Twist(0.2, 0.0)
+    assert make_room(forward, forward, (0.9, 2.0), since, back, clear) == (forward, since)
+    assert make_room(forward, stop, (0.9, 2.0), None, back, clear) == (stop, None)  # no turn: no backing
+    gone = (1.0 + 3 * MAKE_ROOM_M, 2.0)
+    assert make_room(turn, stop, gone, far, back, clear) == (back, gone)  # moved on: a fresh allowance
 
 
 def test_a_stuck_recovery_round_is_finished_once_begun() -> None:
