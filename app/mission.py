@@ -78,6 +78,7 @@ GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
 GOAL_FRESH_S = 1.0  # ... made within this long
 GOAL_M_S_AT = 0.25  # ... and the view scores at least this against the goal picture (~0.5 at it)
 GOAL_APPROACH_M_S = 0.2  # goal in sight, no pose estimate yet: close in at this speed
+GOAL_BACK_M = 1.5  # ... or, seen larger than in the goal picture, back off at most this far
 GOAL_STALE_S = 4.0  # at the estimate with no new estimate for this long: the estimate is dropped
 DRIVE_FAULT_RESET_S = 1.0  # simulated missions: a drive fault is reset this long after it appears, and again
 LOOP_GAP_S = 0.5  # no cycle for this long: past the drives' RPDO deadline (0.35 s), they stopped on their own
@@ -167,6 +168,7 @@ class ControlLoop:
         self._turn_refused = False  # the last cycle's turn in place would swing into a remembered echo
         self._room_from: tuple[float, float] | None = None  # where backing off for a refused turn began
         self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
+        self._goal_back_from: tuple[float, float] | None = None  # where backing toward the goal view began
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -235,6 +237,7 @@ class ControlLoop:
         self._vantage = None
         self._looked = []
         self._transit_reached = False
+        self._goal_back_from = None
         pose = self.odometry.pose
         self._entry = (pose.x, pose.y) if came_through else None
         self._entry_yaw = pose.yaw  # the way into the room: the room lies ahead of the doorway
@@ -723,10 +726,26 @@ class ControlLoop:
             # in sight, no pose estimate yet (too few matches with depth): close in on the view slowly
             if match.m_s <= self.cfg.policy.m_s0 or not match.matched:
                 return Twist()
+            if match.scale_ratio > 1.0 + self.cfg.policy.goal_scale_tol:
+                return self._back_to_goal_view()
             b = bearing(match, self.cfg.policy)
             v = GOAL_APPROACH_M_S * max(0.0, math.cos(b))
             return Twist(v, steer(match, self.cfg.policy))
         return visual_twist(match, decision, self.cfg.policy)
+
+    def _back_to_goal_view(self) -> Twist:
+        """The goal view in sight but seen larger than in the goal picture (keypoint scale ratio
+        above 1 + goal_scale_tol): the robot stands between the goal and the scene it looks at, and
+        closing in would take it farther (warehouse-4 base episode 19 drove 1 m from the goal back
+        into the office doorway, its scale ratio rising from 1.18 to 1.32). Back off slowly, where
+        the rear is clear, at most GOAL_BACK_M for each goal target."""
+        p = self.odometry.pose
+        if self._goal_back_from is None:
+            self._goal_back_from = (p.x, p.y)
+        back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+        if math.dist((p.x, p.y), self._goal_back_from) >= GOAL_BACK_M or not self._recovery_clear(back):
+            return Twist()
+        return back
 
     def _near_echoes(self, scan: Scan) -> FloatArray:
         """The scan's echoes within 2 m, in the axle frame, computed once per scan: the passage
