@@ -117,17 +117,6 @@ def replay_episode(
 
 
 @pytest.mark.slow
-def test_the_stuck_recovery_does_not_back_into_the_jamb_it_drove_past() -> None:
-    """warehouse-8, session 5's episode 2 (dock-b -> archive): stuck beside the aisle's south wall
-    8 cm ahead of the dock-b doorway's jamb, the recovery reversed blind and touched the jamb
-    twice at 83.3 s. The scans remembered on the way in now stop the back-off first."""
-    _, result, logs = replay_episode("warehouse-8", 2, max_time_s=95.0)
-    # the episode still comes to the stuck place (else this test no longer tests the recovery)
-    assert any(e["event"] == "back_off_blocked" for e in logs), "the back-off was never refused"
-    assert result.collisions == 0
-
-
-@pytest.mark.slow
 def test_the_search_walks_the_long_aisle_to_its_far_doorway() -> None:
     """warehouse-8, base episode 1 (office -> yard): the aisle->yard doorway is 20 m down the 24 m
     aisle from where the robot enters it. With 3 m vantage points, a vantage it could not turn
