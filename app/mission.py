@@ -50,6 +50,7 @@ log = get_logger(__name__)
 # Stuck detection while seeking (cycles at the 10 Hz control rate).
 STUCK_SPEED = 0.02  # m/s: slower than this counts as standing
 STUCK_TURN = 0.05  # rad/s
+CYCLE_S = 0.1  # the control period the cycle counts below are written for
 STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
@@ -166,9 +167,9 @@ class ControlLoop:
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
         self._turn_refused = False  # the last cycle's turn in place would swing into a remembered echo
-        self._room_from: tuple[float, float] | None = None  # where backing off for a refused turn began
+        self._room_backed = 0.0  # m backed off for turns the field refused, since one was let through
         self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
-        self._goal_back_from: tuple[float, float] | None = None  # where backing toward the goal view began
+        self._goal_backed = 0.0  # m backed off toward the goal view (seen too large) for this target
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -237,7 +238,8 @@ class ControlLoop:
         self._vantage = None
         self._looked = []
         self._transit_reached = False
-        self._goal_back_from = None
+        self._goal_backed = 0.0
+        self._room_backed = 0.0
         pose = self.odometry.pose
         self._entry = (pose.x, pose.y) if came_through else None
         self._entry_yaw = pose.yaw  # the way into the room: the room lies ahead of the doorway
@@ -684,9 +686,9 @@ class ControlLoop:
     def _make_room(self, turn: Twist, guarded: Twist) -> Twist:
         """A turn in place the field guard refuses: back off to make room for it (see make_room)."""
         back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
-        p = self.odometry.pose
-        twist, self._room_from = make_room(
-            turn, guarded, (p.x, p.y), self._room_from, back, lambda: self._recovery_clear(back)
+        twist, self._room_backed = make_room(
+            turn, guarded, self._room_backed, abs(back.linear) * CYCLE_S, back,
+            lambda: self._recovery_clear(back),
         )
         return twist
 
@@ -736,15 +738,13 @@ class ControlLoop:
     def _back_to_goal_view(self) -> Twist:
         """The goal view in sight but seen larger than in the goal picture (keypoint scale ratio
         above 1 + goal_scale_tol): the robot stands between the goal and the scene it looks at, and
-        closing in would take it farther (warehouse-4 base episode 19 drove 1 m from the goal back
+        closing in would take it farther (warehouse-4 base episode 19 drove 1 m from its goal back
         into the office doorway, its scale ratio rising from 1.18 to 1.32). Back off slowly, where
-        the rear is clear, at most GOAL_BACK_M for each goal target."""
-        p = self.odometry.pose
-        if self._goal_back_from is None:
-            self._goal_back_from = (p.x, p.y)
+        the rear is clear, GOAL_BACK_M in all for each goal target."""
         back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
-        if math.dist((p.x, p.y), self._goal_back_from) >= GOAL_BACK_M or not self._recovery_clear(back):
+        if self._goal_backed >= GOAL_BACK_M or not self._recovery_clear(back):
             return Twist()
+        self._goal_backed += abs(back.linear) * CYCLE_S
         return back
 
     def _near_echoes(self, scan: Scan) -> FloatArray:
@@ -800,33 +800,25 @@ class ControlLoop:
 
 
 def make_room(
-    turn: Twist,
-    guarded: Twist,
-    at: tuple[float, float],
-    since: tuple[float, float] | None,
-    back: Twist,
-    back_clear: Callable[[], bool],
-) -> tuple[Twist, tuple[float, float] | None]:
-    """The twist for a cycle whose command ``turn`` the field guard made ``guarded``, and where the
-    backing off for refused turns began (None: not backing off).
+    turn: Twist, guarded: Twist, backed_m: float, step_m: float, back: Twist, back_clear: Callable[[], bool]
+) -> tuple[Twist, float]:
+    """The twist for a cycle whose command ``turn`` the field guard made ``guarded``, and the
+    distance backed off so far for refused turns.
 
     A turn in place the field guard refuses (the protective field would sweep onto a corner beside
-    the robot) is made room for: back off slowly (``back``, if ``back_clear``) until the turn is let
-    through, up to MAKE_ROOM_M from where the backing began. The field's corners sweep a circle of
-    about 0.9 m around the axle, so a few centimetres free it (warehouse-4 base episode 19 stood
-    15 s in front of a jamb, its turn toward the doorway refused, until the stuck recovery's
-    back-off); beyond that the stuck recovery takes over. A turn let through, or a robot gone
-    2 * MAKE_ROOM_M away, ends it."""
-    if since is not None and (guarded.angular != 0.0 or math.dist(at, since) > 2 * MAKE_ROOM_M):
-        since = None
+    the robot) is made room for: back off slowly (``back``, ``step_m`` a cycle, if ``back_clear``)
+    until the turn is let through, MAKE_ROOM_M in all until a turn in place is let through again.
+    The field's corners sweep a circle of about 0.9 m around the axle, so a few centimetres free it
+    (warehouse-4 base episode 19 stood 15 s in front of a jamb, its turn toward the doorway
+    refused, until the stuck recovery's back-off); beyond that the stuck recovery takes over. The
+    allowance is for the distance backed, not for the way from where it began: turning to a goal's
+    heading beside a wall, backing off and driving back to the goal went round for 100 s."""
+    if guarded.linear == 0.0 and guarded.angular != 0.0:
+        return guarded, 0.0  # a turn in place let through: the room was made
     refused = turn.linear == 0.0 and turn.angular != 0.0 and guarded == Twist()
-    if not refused:
-        return guarded, since
-    if since is None:
-        since = at
-    if math.dist(at, since) >= MAKE_ROOM_M or not back_clear():
-        return guarded, since
-    return back, since
+    if not refused or backed_m >= MAKE_ROOM_M or not back_clear():
+        return guarded, backed_m
+    return back, backed_m + step_m
 
 
 def next_stuck_count(count: int, *, wants: bool, standing: bool) -> int:

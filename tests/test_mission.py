@@ -149,25 +149,28 @@ def test_a_search_turn_does_not_swing_the_rear_into_the_wall_it_cannot_see() -> 
 
 
 def test_a_turn_the_field_refuses_is_made_room_for_by_backing_off() -> None:
-    """A turn in place cut to nothing by the field guard: back off, at most MAKE_ROOM_M, and only
-    where the rear is clear; a turn let through ends it, and so does moving on."""
+    """A turn in place cut to nothing by the field guard: back off, MAKE_ROOM_M in all, and only
+    where the rear is clear; a turn in place let through renews the allowance."""
     from app.mission import MAKE_ROOM_M, make_room
 
     turn, stop, back = Twist(0.0, 0.6), Twist(0.0, 0.0), Twist(-0.05, 0.0)
     clear, blocked = (lambda: True), (lambda: False)
-    twist, since = make_room(turn, stop, (1.0, 2.0), None, back, clear)
-    assert twist == back and since == (1.0, 2.0)  # refused: back off, from here
-    twist, since = make_room(turn, stop, (0.9, 2.0), since, back, clear)
-    assert twist == back and since == (1.0, 2.0)
-    far = (1.0 - MAKE_ROOM_M, 2.0)
-    assert make_room(turn, stop, far, since, back, clear) == (stop, since)  # backed far enough
-    assert make_room(turn, stop, (1.0, 2.0), None, back, blocked) == (stop, (1.0, 2.0))  # rear not clear
-    assert make_room(turn, turn, (0.9, 2.0), since, back, clear) == (turn, None)  # let through: done
+    step = 0.005
+    assert make_room(turn, stop, 0.0, step, back, clear) == (back, step)  # refused: back off
+    assert make_room(turn, stop, 0.0, step, back, blocked) == (stop, 0.0)  # not into the rear
+    backed, cycles = 0.0, 0
+    while True:
+        twist, backed = make_room(turn, stop, backed, step, back, clear)
+        if twist == stop:
+            break
+        cycles += 1
+        # the policy drives on for a cycle in between (a goal's heading turn, then back to it):
+        # the allowance is for the distance backed in all
+        assert make_room(Twist(0.1, 0.3), Twist(0.1, 0.3), backed, step, back, clear)[1] == backed
+    assert cycles == round(MAKE_ROOM_M / step) and backed >= MAKE_ROOM_M
+    assert make_room(turn, turn, backed, step, back, clear) == (turn, 0.0)  # let through: renewed
     forward = Twist(0.2, 0.0)
-    assert make_room(forward, forward, (0.9, 2.0), since, back, clear) == (forward, since)
-    assert make_room(forward, stop, (0.9, 2.0), None, back, clear) == (stop, None)  # no turn: no backing
-    gone = (1.0 + 3 * MAKE_ROOM_M, 2.0)
-    assert make_room(turn, stop, gone, far, back, clear) == (back, gone)  # moved on: a fresh allowance
+    assert make_room(forward, stop, 0.1, step, back, clear) == (stop, 0.1)  # no turn: no backing
 
 
 def test_a_stuck_recovery_round_is_finished_once_begun() -> None:
