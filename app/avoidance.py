@@ -204,11 +204,14 @@ def avoid(
     v, w = _candidates(ref, current, max_v, cfg)
 
     ok, now_clear = _admissible(points, v, w, cfg, footprint)
-    # Only twists the field guard lets through, where there are any: a twist it cuts to nothing
-    # left the robot standing while an admissible one turned away (warehouse-4 base episode 19).
-    # (Standing always keeps the field clear: it does not count.)
-    in_field = ok & _field_clear(points, v, w, cfg, footprint)
-    if (in_field & ((v > 1e-9) | (np.abs(w) > 1e-9))).any():
+    # Only twists the field guard lets through, at full or half speed, where there are any: a twist
+    # it cuts to nothing left the robot standing while an admissible one turned away (warehouse-4
+    # base episode 19); where none of them drives on, the guard decides as before. One the guard
+    # would halve stays (dropping those too kept the robot standing where it had moved, 2026-12-21).
+    in_field = ok & (
+        _field_clear(points, v, w, cfg, footprint) | _field_clear(points, 0.5 * v, 0.5 * w, cfg, footprint)
+    )
+    if (in_field & (v > 1e-9)).any():
         ok = in_field
     if not ok.any():
         return AvoidanceResult(Twist(0.0, 0.0), now_clear, True, True, 0, heading)

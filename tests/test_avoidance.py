@@ -106,7 +106,9 @@ def test_the_window_limits_acceleration() -> None:
 
 
 def test_corridor_is_driven_straight() -> None:
-    walls = [(-1.0, 0.4, 6.0, 0.5), (-1.0, -0.5, 6.0, -0.4)]  # 0.8 m wide for a 0.5 m robot
+    # 0.96 m wide for a 0.5 m robot: wider than the scanner's protective field (0.8 m, and the
+    # guard's margin), which no narrower corridor leaves clear
+    walls = [(-1.0, 0.48, 6.0, 0.58), (-1.0, -0.58, 6.0, -0.48)]
     path, _ = drive(walls, 8.0)
     assert path[-1][0] > 2.5
     assert max(abs(p[1]) for p in path) < 0.05
