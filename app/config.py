@@ -66,9 +66,9 @@ class AvoidanceConfig:
     w_samples: int = 11  # candidate turn rates across the window
     clearance_m: float = 0.05  # the footprint grown by this may not touch a scan point
     clearance_good_m: float = 0.5  # clearance beyond this earns no more reward
-    clearance_credit_per_m: float = 0.3  # a scan point counts this much clearer per metre down the curve
+    clearance_credit_per_m: float = 0.3  # a point counts this much clearer per metre from the robot; >= 0
     heading_weight: float = 1.0  # cost of |w - w_visual| / max turn rate
-    speed_weight: float = 0.5  # cost of |v - v_visual| / max speed
+    speed_weight: float = 0.5  # cost of speed short of v_visual, as far as the window reaches / max speed
     clearance_weight: float = 1.0  # cost of clearance short of clearance_good_m
     range_m: float = 4.0  # scan points farther than this are ignored
     # The scanner's protective field (configured in the S300 itself): commands whose next

@@ -59,6 +59,7 @@ protective_range_m = 0.6
         ('[camera]\nbackend = "kinect"', "camera.backend"),
         ('[camera]\nbackend = "playback"', "camera.playback_file"),
         ("[lidar]\ntimeout_s = -1", "lidar.timeout_s"),
+        ("[policy.avoidance]\nclearance_credit_per_m = -0.1", "policy.avoidance.clearance_credit_per_m"),
         ('log = "debug"', "log"),
     ],
 )
