@@ -657,7 +657,12 @@ class ControlLoop:
         if refused and not self._turn_refused:
             log.info("turn_refused_rear", angular=round(twist.angular, 2))
         self._turn_refused = refused
-        return self._unstick(desired, Twist() if refused else twist)
+        twist = self._unstick(desired, Twist() if refused else twist)
+        # Every move, backwards too, keeps the field off what is beside the robot: reversing or
+        # turning on a backward arc brings an echo beside the front corners into the field, and an
+        # echo left inside it holds the drives stopped for good (warehouse-4 base episode 9, a
+        # back-off in the packing doorway, 270 s).
+        return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
 
     def _arc_for_turn(self, scan: Scan, twist: Twist) -> Twist:
         """While an echo is inside the turning radius (a jamb beside the robot in a doorway) the
