@@ -11,16 +11,20 @@
 2. Dynamic window: the twists reachable within one control step (``step_s``) from ``current``
    are rolled out over ``horizon_s``; a twist is admissible when the footprint grown by
    ``clearance_m`` stays off every scan point for as long as braking from it takes (a turn in
-   place: the whole rollout). The cheapest admissible twist wins:
+   place: the whole rollout), and, where any forward twist does, when the field guard lets it
+   through at full or half speed. The cheapest admissible twist wins:
 
-       heading_weight * |w - w_ref| / max_turn  +  speed_weight * |v - v_ref| / max_speed
+       heading_weight * |w - w_ref| / max_turn  +  speed_weight * short / max_speed
        + clearance_weight * max(0, 1 - clearance / clearance_good_m)
 
-   where ``clearance`` is the least, over the curve's first ``open_m``, of the gap to the nearest
-   scan point plus ``clearance_credit_per_m`` for each metre from here it lies on the curve: the robot
-   steers again every step, so a point far down the curve matters less than one beside it. Without
-   the credit a point 1.5 m ahead rated every way forward dearer than standing still, and the robot
-   stood in front of an open doorway (warehouse-4 base episode 19: 20 s at a time).
+   where ``short`` is |v - v_reach|, v_reach being v_ref clipped into the window (standing: all
+   of v_ref; from standing the window reaches only 0.05 m/s, and against v_ref itself a creep
+   saved too little over standing), and ``clearance`` is the least, over the curve's first
+   ``open_m``, of the gap to the nearest scan point plus ``clearance_credit_per_m`` for each metre
+   from here it lies on the curve: the robot steers again every step, so a point far down the
+   curve matters less than one beside it. Without the credit a point 1.5 m ahead rated every way
+   forward dearer than standing still, and the robot stood in front of an open doorway
+   (warehouse-4 base episode 19: 20 s at a time).
 
 So with nothing near, the visual twist is returned unchanged; a box ahead is passed on the side
 that costs least heading, and the visual heading takes over again once its corridor is open.

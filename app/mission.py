@@ -660,8 +660,7 @@ class ControlLoop:
         twist = self._unstick(desired, Twist() if refused else twist)
         # Every move, backwards too, keeps the field off what is beside the robot: reversing or
         # turning on a backward arc brings an echo beside the front corners into the field, and an
-        # echo left inside it holds the drives stopped for good (warehouse-4 base episode 9, a
-        # back-off in the packing doorway, 270 s).
+        # echo left inside it holds the drives stopped for as long as it stays there.
         return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
 
     def _arc_for_turn(self, scan: Scan, twist: Twist) -> Twist:
