@@ -320,24 +320,32 @@ def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: Footp
 def _field_clear(
     points: FloatArray, v: FloatArray, w: FloatArray, cfg: AvoidanceConfig, fp: FootprintConfig
 ) -> npt.NDArray[np.bool_]:
-    """Which twists keep every echo not yet inside the protective field (grown by field_margin_m)
-    out of it over the next guard_horizon_s."""
+    """Which twists keep the echoes out of the protective field over the next guard_horizon_s:
+    an echo outside the field grown by field_margin_m stays out of the grown field, and one in the
+    margin band stays out of the field itself. Only echoes already inside the field are left to
+    the interlock. (Leaving the whole band to it let the robot creep a corner 2 cm inside the
+    grown field into the field: warehouse-4 base episode 9 stood 270 s on a protective stop.)"""
     x0 = fp.scanner_x_m
-    x1 = x0 + cfg.field_front_m + cfg.field_margin_m
-    half = cfg.field_half_width_m + cfg.field_margin_m
+    m = cfg.field_margin_m
 
-    def inside(px: FloatArray, py: FloatArray) -> npt.NDArray[np.bool_]:
-        return (px >= x0) & (px <= x1) & (np.abs(py) <= half)
+    def inside(px: FloatArray, py: FloatArray, margin: float) -> npt.NDArray[np.bool_]:
+        x1 = x0 + cfg.field_front_m + margin
+        return (px >= x0) & (px <= x1) & (np.abs(py) <= cfg.field_half_width_m + margin)
 
-    pts = points[~inside(points[:, 0], points[:, 1])] if points.shape[0] else points
-    if pts.shape[0] == 0:
+    if points.shape[0] == 0:
         return np.ones(v.shape[0], dtype=bool)
+    grown = inside(points[:, 0], points[:, 1], m)
+    clear = np.ones(v.shape[0], dtype=bool)
     steps = max(1, round(cfg.guard_horizon_s / cfg.step_s))
     times = np.linspace(cfg.step_s, cfg.guard_horizon_s, steps)
     x, y, yaw = rollout_poses(v, w, times)
     c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    dx = pts[:, 0][None, None, :] - x[..., None]
-    dy = pts[:, 1][None, None, :] - y[..., None]
-    hit = np.asarray(inside(c * dx + s * dy, -s * dx + c * dy).any(axis=(1, 2)), dtype=bool)
-    clear: npt.NDArray[np.bool_] = ~hit
+    in_field = inside(points[:, 0], points[:, 1], 0.0)
+    for pts, margin in ((points[~grown], m), (points[grown & ~in_field], 0.0)):
+        if pts.shape[0] == 0:
+            continue
+        dx = pts[:, 0][None, None, :] - x[..., None]
+        dy = pts[:, 1][None, None, :] - y[..., None]
+        hit = np.asarray(inside(c * dx + s * dy, -s * dx + c * dy, margin).any(axis=(1, 2)), dtype=bool)
+        clear &= ~hit
     return clear

@@ -227,6 +227,17 @@ def test_field_guard_will_not_turn_the_protective_field_onto_a_pillar_beside_the
     assert field_guard(ray_cast((0.0, 0.0, 0.0), []), Twist(0.0, 0.6), cfg, FP) == Twist(0.0, 0.6)
 
 
+def test_field_guard_will_not_creep_an_echo_from_the_margin_into_the_field() -> None:
+    # A box whose face lies 1 cm beyond the protective field's front edge: inside the margin the
+    # guard grows the field by, not yet inside the field. Creeping on would push it in (and a
+    # static echo in the field holds the drives stopped); backing away or standing stays allowed.
+    cfg = AvoidanceConfig()
+    face = FP.scanner_x_m + cfg.field_front_m + 0.01
+    scan = ray_cast((0.0, 0.0, 0.0), [(face, -0.2, face + 0.3, 0.2)])
+    assert field_guard(scan, Twist(0.05, 0.0), cfg, FP) == Twist(0.0, 0.0)
+    assert field_guard(scan, Twist(-0.05, 0.0), cfg, FP) == Twist(-0.05, 0.0)
+
+
 # -------------------------------------------------------------------------------------- homing
 
 
