@@ -39,7 +39,7 @@ Geometry: points are taken into the axle frame (x ahead, y left; the scanner sit
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -61,6 +61,7 @@ NO_ECHO_M = 0.01  # ranges at or below this are no echo (S300: 0 = no measuremen
 MAX_ECHO_M = 81.0  # the S300's "no echo" code is 8191 cm
 _THIN_BEAMS = 2  # avoidance looks at the nearest echo per 1 deg: half the work, same obstacles
 _PATH_SAMPLES = 11  # poses along each candidate's curve for its clearance rating
+_FIELD_REACH_M = 2.0  # echoes farther than this cannot reach the field within one guard horizon
 _TURNING_RAD_S = 0.05  # |w| above this counts as turning one way (for the side hysteresis)
 
 
@@ -212,8 +213,9 @@ def avoid(
     # it cuts to nothing left the robot standing while an admissible one turned away (warehouse-4
     # base episode 19); where none of them drives on, the guard decides as before. One the guard
     # would halve stays (dropping those too kept the robot standing where it had moved, 2026-12-21).
+    fresh = _fresh_points(scan, footprint)
     in_field = ok & (
-        _field_clear(points, v, w, cfg, footprint) | _field_clear(points, 0.5 * v, 0.5 * w, cfg, footprint)
+        _field_clear(fresh, v, w, cfg, footprint) | _field_clear(fresh, 0.5 * v, 0.5 * w, cfg, footprint)
     )
     if (in_field & (v > 1e-9)).any():
         ok = in_field
@@ -308,7 +310,7 @@ def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: Footp
     x1 = footprint.scanner_x_m + cfg.field_front_m + cfg.field_margin_m
     half = cfg.field_half_width_m + cfg.field_margin_m
     reach = math.hypot(x1, half) + abs(twist.linear) * cfg.guard_horizon_s + 0.1
-    pts = scan_points(scan, footprint, reach, thin=_THIN_BEAMS)
+    pts = _fresh_points(scan, footprint, reach)
     scales = np.array([1.0, 0.5])
     clear = _field_clear(pts, twist.linear * scales, twist.angular * scales, cfg, footprint)
     for scale, ok in zip(scales, clear, strict=True):
@@ -317,14 +319,23 @@ def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: Footp
     return Twist(0.0, 0.0)
 
 
+def _fresh_points(scan: Scan, fp: FootprintConfig, reach: float = _FIELD_REACH_M) -> FloatArray:
+    """Echoes the scanner does not flag as inside its protective field, within ``reach``: those
+    flagged are the interlock's business (backing away from them stays possible), every other one
+    must stay out of the field. The scanner's own flags decide, not our geometry: an echo on the
+    field's edge, rounded to the centimetre, reads inside here while the scanner counts it out."""
+    unflagged = replace(scan, ranges=np.where(scan.protective, np.inf, scan.ranges))
+    return scan_points(unflagged, fp, reach, thin=_THIN_BEAMS)
+
+
 def _field_clear(
     points: FloatArray, v: FloatArray, w: FloatArray, cfg: AvoidanceConfig, fp: FootprintConfig
 ) -> npt.NDArray[np.bool_]:
-    """Which twists keep the echoes out of the protective field over the next guard_horizon_s:
-    an echo outside the field grown by field_margin_m stays out of the grown field, and one in the
-    margin band stays out of the field itself. Only echoes already inside the field are left to
-    the interlock. (Leaving the whole band to it let the robot creep a corner 2 cm inside the
-    grown field into the field: warehouse-4 base episode 9 stood 270 s on a protective stop.)"""
+    """Which twists keep the echoes ``points`` (none of them flagged inside the protective field)
+    out of it over the next guard_horizon_s: an echo outside the field grown by field_margin_m
+    stays out of the grown field, and one in the margin band stays out of the field itself.
+    (Leaving the band to the interlock let the robot creep a corner 2 cm past the margin into the
+    field: warehouse-4 base episode 9 stood 270 s on a protective stop.)"""
     x0 = fp.scanner_x_m
     m = cfg.field_margin_m
 
@@ -340,8 +351,7 @@ def _field_clear(
     times = np.linspace(cfg.step_s, cfg.guard_horizon_s, steps)
     x, y, yaw = rollout_poses(v, w, times)
     c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    in_field = inside(points[:, 0], points[:, 1], 0.0)
-    for pts, margin in ((points[~grown], m), (points[grown & ~in_field], 0.0)):
+    for pts, margin in ((points[~grown], m), (points[grown], 0.0)):
         if pts.shape[0] == 0:
             continue
         dx = pts[:, 0][None, None, :] - x[..., None]

@@ -6,6 +6,7 @@ Scans are ray-cast from boxes (tests/test_avoidance.py); goal homing renders the
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -19,6 +20,7 @@ from app.odometry import OdomPose, WheelOdometry, wrap
 from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, in_passage, through
 from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase, opening_for_bearing
 from hal.diffdrive import DiffDrive
+from hal.sim.s300_emulator import field_flags
 from hal.types import DrivePowerState, DriveStatus, Twist, WheelState
 
 FP = FootprintConfig()
@@ -236,6 +238,21 @@ def test_field_guard_will_not_creep_an_echo_from_the_margin_into_the_field() -> 
     scan = ray_cast((0.0, 0.0, 0.0), [(face, -0.2, face + 0.3, 0.2)])
     assert field_guard(scan, Twist(0.05, 0.0), cfg, FP) == Twist(0.0, 0.0)
     assert field_guard(scan, Twist(-0.05, 0.0), cfg, FP) == Twist(-0.05, 0.0)
+
+
+def test_field_guard_goes_by_the_scanners_flags_on_the_fields_edge() -> None:
+    # A face on the protective field's front edge: its echoes, rounded to the centimetre, read
+    # inside the field here, while the scanner (which measures before rounding) flags none of them.
+    # Such an echo is not yet the interlock's business: creeping on would trip the field. One the
+    # scanner does flag is: backing away from it stays allowed.
+    cfg = AvoidanceConfig()
+    face = FP.scanner_x_m + cfg.field_front_m
+    edge = ray_cast((0.0, 0.0, 0.0), [(face, -0.03, face + 0.3, 0.03)])  # a post: all its echoes at 0.50 m
+    assert field_guard(edge, Twist(0.02, 0.0), cfg, FP) == Twist(0.0, 0.0)
+    inside = ray_cast((0.0, 0.0, 0.0), [(face - 0.05, -0.2, face + 0.3, 0.2)])
+    inside = dataclasses.replace(inside, protective=field_flags(inside.angles, inside.ranges)[0])
+    assert inside.protective.any()
+    assert field_guard(inside, Twist(-0.05, 0.0), cfg, FP) == Twist(-0.05, 0.0)
 
 
 # -------------------------------------------------------------------------------------- homing
