@@ -679,7 +679,7 @@ class ControlLoop:
             if twist.linear == 0.0:
                 # No way forward: the same turn on a slow arc backwards, checked against what the
                 # scanner saw behind (it cannot see there now).
-                back = -0.5 * self.cfg.safety.max_reverse_m_s
+                back = self._slow_back().linear
                 arc = Twist(back, math.copysign(abs(back) / radius, w))  # the heading turns the same way
                 twist = arc if self._recovery_clear(arc) else Twist()
         w_max = abs(twist.linear) / radius
@@ -687,9 +687,14 @@ class ControlLoop:
             twist = Twist(twist.linear, math.copysign(w_max, twist.angular))
         return twist
 
+    def _slow_back(self) -> Twist:
+        """The one slow reverse every backing move uses (stuck back-off, make-room, the backward
+        turn arc, the goal back-off): half the interlock's blind-reversing limit."""
+        return Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+
     def _make_room(self, turn: Twist, guarded: Twist) -> Twist:
         """A turn in place the field guard refuses: back off to make room for it (see make_room)."""
-        back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+        back = self._slow_back()
         twist, self._room_backed = make_room(
             turn, guarded, self._room_backed, abs(back.linear) * CYCLE_S, back,
             lambda: self._recovery_clear(back),
@@ -745,7 +750,7 @@ class ControlLoop:
         closing in would take it farther (warehouse-4 base episode 19 drove 1 m from its goal back
         into the office doorway, its scale ratio rising from 1.18 to 1.32). Back off slowly, where
         the rear is clear, GOAL_BACK_M in all for each goal target."""
-        back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+        back = self._slow_back()
         if self._goal_backed >= GOAL_BACK_M or not self._recovery_clear(back):
             return Twist()
         self._goal_backed += abs(back.linear) * CYCLE_S
@@ -782,7 +787,7 @@ class ControlLoop:
         if self._stuck >= STUCK_CYCLES:
             phase = (self._stuck - STUCK_CYCLES) % (BACK_OFF_CYCLES + TURN_CYCLES)
             if phase < BACK_OFF_CYCLES:
-                back = Twist(-0.5 * self.cfg.safety.max_reverse_m_s, 0.0)
+                back = self._slow_back()
                 if self._recovery_clear(back):
                     return back
                 # Something the scanner saw on the way in is behind the robot now (a jamb it
