@@ -319,6 +319,41 @@ def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: Footp
     return Twist(0.0, 0.0)
 
 
+_NUDGES_RAD_S = (0.05, 0.1, 0.2, 0.3)  # nudge_through: the extra turns tried, least first
+
+
+def nudge_through(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: FootprintConfig) -> Twist:
+    """``field_guard(twist)``; where that leaves a forward ``twist`` standing, the least extra turn
+    either way (``_NUDGES_RAD_S``), at its speed or half of it, that the guard lets through and
+    that keeps the footprint off every echo while braking.
+
+    Turning swings what lies ahead sideways by its distance times the change of heading, so a few
+    hundredths of a radian take an echo on the field's edge out of its way where driving straight
+    on cannot (warehouse-8's wash rack ends 0.41 m beside the wash-yard doorway's axis, inside
+    field_margin_m of the 0.4 m field: lined up on the axis, every straight twist was refused and
+    episodes 7 and 10 stood before that doorway until the leg's time-out).
+    """
+    guarded = field_guard(scan, twist, cfg, footprint)
+    if guarded != Twist(0.0, 0.0) or twist.linear <= 0.0:
+        return guarded
+    x1 = footprint.scanner_x_m + cfg.field_front_m + cfg.field_margin_m
+    half = cfg.field_half_width_m + cfg.field_margin_m
+    reach = math.hypot(x1, half) + twist.linear * cfg.guard_horizon_s + 0.1
+    fresh = _fresh_points(scan, footprint, reach)
+    near = scan_points(scan, footprint, reach + twist.linear * cfg.horizon_s, thin=_THIN_BEAMS)
+    # the same turn first on the side the twist already turns to
+    side = 1.0 if twist.angular >= 0.0 else -1.0
+    dw = np.array([d * s for d in _NUDGES_RAD_S for s in (side, -side)])
+    for scale in (1.0, 0.5):
+        v = np.full(dw.shape, twist.linear * scale)
+        w = twist.angular * scale + dw
+        ok = _field_clear(fresh, v, w, cfg, footprint) & _admissible(near, v, w, cfg, footprint)[0]
+        if ok.any():
+            i = int(np.argmax(ok))
+            return Twist(float(v[i]), float(w[i]))
+    return Twist(0.0, 0.0)
+
+
 def _fresh_points(scan: Scan, fp: FootprintConfig, reach: float = _FIELD_REACH_M) -> FloatArray:
     """Echoes the scanner does not flag as inside its protective field, within ``reach``: those
     flagged are the interlock's business (backing away from them stays possible), every other one

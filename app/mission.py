@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from app.avoidance import avoid, corridor_free, field_guard, scan_points
+from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
 from app.config import Config
 from app.goal import Goal
 from app.homing import GoalEstimate, GoalHoming, HomingConfig, relative_goal_pose
@@ -644,6 +644,10 @@ class ControlLoop:
         if desired.linear > 0 and not in_doorway:
             result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
             twist, self._open_heading = result.twist, result.heading_rad
+        if in_doorway:
+            # on the axis, an echo on the field's edge just past a jamb refuses every straight twist:
+            # turned aside a little instead (nudge_through)
+            twist = nudge_through(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
         guarded = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
         twist = self._make_room(twist, guarded)
         if not self._turn_in_place:
@@ -738,21 +742,26 @@ class ControlLoop:
             if match.m_s <= self.cfg.policy.m_s0 or not match.matched:
                 return Twist()
             if match.scale_ratio > 1.0 + self.cfg.policy.goal_scale_tol:
-                return self._back_to_goal_view()
+                back = self._back_to_goal_view()
+                if back is not None:
+                    return back
             b = bearing(match, self.cfg.policy)
             v = GOAL_APPROACH_M_S * max(0.0, math.cos(b))
             return Twist(v, steer(match, self.cfg.policy))
         return visual_twist(match, decision, self.cfg.policy)
 
-    def _back_to_goal_view(self) -> Twist:
+    def _back_to_goal_view(self) -> Twist | None:
         """The goal view in sight but seen larger than in the goal picture (keypoint scale ratio
         above 1 + goal_scale_tol): the robot stands between the goal and the scene it looks at, and
         closing in would take it farther (warehouse-4 base episode 19 drove 1 m from its goal back
         into the office doorway, its scale ratio rising from 1.18 to 1.32). Back off slowly, where
-        the rear is clear, GOAL_BACK_M in all for each goal target."""
+        the rear is clear, GOAL_BACK_M in all for each goal target. None once that is spent or
+        the rear is not clear: close in as before. (Standing there instead held warehouse-8 base
+        episode 12 at 1.5 m from its goal view for 130 s, wanting nothing, so no stuck recovery
+        ran, until the leg's time-out.)"""
         back = self._slow_back()
         if self._goal_backed >= GOAL_BACK_M or not self._recovery_clear(back):
-            return Twist()
+            return None
         self._goal_backed += abs(back.linear) * CYCLE_S
         return back
 

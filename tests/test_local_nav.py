@@ -12,7 +12,7 @@ import math
 import pytest
 from test_avoidance import ray_cast
 
-from app.avoidance import field_guard, scan_points
+from app.avoidance import field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, FootprintConfig, NavigatorConfig
 from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.matching import FeatureMatcher
@@ -306,3 +306,24 @@ def test_a_crossed_off_opening_stays_crossed_off_when_seen_through_another() -> 
     kept = mem.get(visited.id)
     assert kept is not None and kept.rejected and kept.sightings == 2  # the sighting merged into it
     assert [round(o.x, 1) for o in mem.candidates(here)] == [4.0]
+
+
+def test_a_doorway_whose_straight_line_the_field_refuses_is_passed_turned_a_little_aside() -> None:
+    # Lined up on a 1.2 m doorway's axis, a shelf's end just past the right jamb lies 0.415 m beside
+    # the axis: outside the 0.4 m protective field, inside the margin the guard grows it by. Every
+    # straight twist would bring it into the grown field; a slight turn to the left swings it out.
+    # (warehouse-8's wash rack beside the wash-yard doorway: episodes 7 and 10 stood there.)
+    cfg = AvoidanceConfig()
+    jambs = [(0.6, 0.6, 0.8, 1.5), (0.6, -1.5, 0.8, -0.6)]
+    shelf = (0.88, -1.2, 2.4, -0.415)
+    scan = ray_cast((0.0, 0.0, 0.0), [*jambs, shelf])
+    straight = Twist(0.3, 0.0)
+    assert field_guard(scan, straight, cfg, FP) == Twist(0.0, 0.0)
+    nudged = nudge_through(scan, straight, cfg, FP)
+    assert nudged.linear > 0.0 and nudged.angular > 0.0  # on, turning away from the shelf
+    assert abs(nudged.angular) <= 0.3
+    assert field_guard(scan, nudged, cfg, FP) == nudged
+    # let through as it is: unchanged; a wall across the way: no nudge gets past it
+    assert nudge_through(ray_cast((0.0, 0.0, 0.0), jambs), straight, cfg, FP) == straight
+    wall = ray_cast((0.0, 0.0, 0.0), [(0.9, -2.0, 1.1, 2.0)])
+    assert nudge_through(wall, straight, cfg, FP) == Twist(0.0, 0.0)
