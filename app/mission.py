@@ -644,11 +644,10 @@ class ControlLoop:
         if desired.linear > 0 and not in_doorway:
             result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
             twist, self._open_heading = result.twist, result.heading_rad
-        if in_doorway:
-            # on the axis, an echo on the field's edge just past a jamb refuses every straight twist:
-            # turned aside a little instead (nudge_through)
-            twist = nudge_through(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
-        guarded = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+        # On a doorway's axis an echo on the field's edge just past a jamb can refuse every straight
+        # twist: there the guard turns it a little aside instead (nudge_through).
+        guard = nudge_through if in_doorway else field_guard
+        guarded = guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
         twist = self._make_room(twist, guarded)
         if not self._turn_in_place:
             twist = self._arc_for_turn(scan, twist)
