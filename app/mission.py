@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
-from app.config import Config
+from app.config import AvoidanceConfig, Config, FootprintConfig
 from app.goal import Goal
 from app.homing import GoalEstimate, GoalHoming, HomingConfig, relative_goal_pose
 from app.log import get_logger
@@ -667,28 +667,12 @@ class ControlLoop:
         return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
 
     def _arc_for_turn(self, scan: Scan, twist: Twist) -> Twist:
-        """While an echo is inside the turning radius (a jamb beside the robot in a doorway) the
-        interlock lets no turn in place through, only arcs no tighter than that radius. A turn
-        becomes the tightest such arc forward, where avoidance and the field guard admit one; and
-        every twist is cut as the interlock would cut it, so that what the stuck detector sees is
-        what reaches the wheels (warehouse-4 base episode 19 stood 120 s in a doorway, commanding
-        a turn the interlock held at zero)."""
-        ac, fp = self.cfg.policy.avoidance, self.cfg.safety.footprint
-        radius = turning_radius(self.cfg.safety)
-        if twist.linear == 0.0 and twist.angular != 0.0:
-            w = twist.angular
-            arc = Twist(min(abs(w) * radius, self.cfg.policy.max_speed_m_s), w)
-            twist = field_guard(scan, avoid(scan, arc, self._twist, ac, fp).twist, ac, fp)
-            if twist.linear == 0.0:
-                # No way forward: the same turn on a slow arc backwards, checked against what the
-                # scanner saw behind (it cannot see there now).
-                back = self._slow_back().linear
-                arc = Twist(back, math.copysign(abs(back) / radius, w))  # the heading turns the same way
-                twist = arc if self._recovery_clear(arc) else Twist()
-        w_max = abs(twist.linear) / radius
-        if abs(twist.angular) > w_max:
-            twist = Twist(twist.linear, math.copysign(w_max, twist.angular))
-        return twist
+        """The interlock lets no turn in place through: the turn as an arc (see arc_for_turn)."""
+        back = self._slow_back()
+        return arc_for_turn(
+            scan, twist, self._twist, turning_radius(self.cfg.safety), self.cfg.policy.max_speed_m_s,
+            self.cfg.policy.avoidance, self.cfg.safety.footprint, back.linear, self._recovery_clear,
+        )
 
     def _slow_back(self) -> Twist:
         """The one slow reverse every backing move uses (stuck back-off, make-room, the backward
@@ -750,19 +734,12 @@ class ControlLoop:
         return visual_twist(match, decision, self.cfg.policy)
 
     def _back_to_goal_view(self) -> Twist | None:
-        """The goal view in sight but seen larger than in the goal picture (keypoint scale ratio
-        above 1 + goal_scale_tol): the robot stands between the goal and the scene it looks at, and
-        closing in would take it farther (warehouse-4 base episode 19 drove 1 m from its goal back
-        into the office doorway, its scale ratio rising from 1.18 to 1.32). Back off slowly, where
-        the rear is clear, GOAL_BACK_M in all for each goal target. None once that is spent or
-        the rear is not clear: close in as before. (Standing there instead held warehouse-8 base
-        episode 12 at 1.5 m from its goal view for 130 s, wanting nothing, so no stuck recovery
-        ran, until the leg's time-out.)"""
+        """The goal view seen larger than in the goal picture: back away from it (see goal_back_off)."""
         back = self._slow_back()
-        if self._goal_backed >= GOAL_BACK_M or not self._recovery_clear(back):
-            return None
-        self._goal_backed += abs(back.linear) * CYCLE_S
-        return back
+        twist, self._goal_backed = goal_back_off(
+            self._goal_backed, abs(back.linear) * CYCLE_S, back, lambda: self._recovery_clear(back)
+        )
+        return twist
 
     def _near_echoes(self, scan: Scan) -> FloatArray:
         """The scan's echoes within 2 m, in the axle frame, computed once per scan: the passage
@@ -835,6 +812,60 @@ def make_room(
     refused = turn.linear == 0.0 and turn.angular != 0.0 and guarded == Twist()
     if not refused or backed_m >= MAKE_ROOM_M or not back_clear():
         return guarded, backed_m
+    return back, backed_m + step_m
+
+
+def arc_for_turn(
+    scan: Scan,
+    twist: Twist,
+    current: Twist,
+    radius: float,
+    max_speed: float,
+    ac: AvoidanceConfig,
+    fp: FootprintConfig,
+    back_speed: float,
+    back_clear: Callable[[Twist], bool],
+) -> Twist:
+    """``twist`` as the interlock will let it through while an echo is inside the turning radius
+    ``radius`` (a jamb beside the robot in a doorway): no turn in place, only arcs no tighter than
+    that radius.
+
+    A turn in place becomes the tightest such arc forward (``max_speed`` at most, from ``current``
+    through avoidance and the field guard); where there is no way forward, the same turn on a slow
+    arc backwards (``back_speed``, negative) if ``back_clear`` passes it, since the scanner cannot
+    see behind; else standing. Every other twist is cut to the radius as the interlock would cut it,
+    so that what the stuck detector sees is what reaches the wheels (warehouse-4 base episode 19
+    stood 120 s in a doorway, commanding a turn the interlock held at zero)."""
+    if twist.linear == 0.0 and twist.angular != 0.0:
+        w = twist.angular
+        arc = Twist(min(abs(w) * radius, max_speed), w)
+        twist = field_guard(scan, avoid(scan, arc, current, ac, fp).twist, ac, fp)
+        if twist.linear == 0.0:
+            # backwards, the heading turns the same way as the turn asked for
+            back = Twist(back_speed, math.copysign(abs(back_speed) / radius, w))
+            twist = back if back_clear(back) else Twist()
+    w_max = abs(twist.linear) / radius
+    if abs(twist.angular) > w_max:
+        twist = Twist(twist.linear, math.copysign(w_max, twist.angular))
+    return twist
+
+
+def goal_back_off(
+    backed_m: float, step_m: float, back: Twist, back_clear: Callable[[], bool]
+) -> tuple[Twist | None, float]:
+    """The twist for a cycle that sees the goal view in sight but larger than in the goal picture
+    (keypoint scale ratio above 1 + goal_scale_tol), and the distance backed off so far for this
+    goal target.
+
+    The robot stands between the goal and the scene it looks at, and closing in would take it
+    farther (warehouse-4 base episode 19 drove 1 m from its goal back into the office doorway, its
+    scale ratio rising from 1.18 to 1.32): back off slowly (``back``, ``step_m`` a cycle) where
+    ``back_clear``, GOAL_BACK_M in all. None once that is spent or the rear is not clear: the
+    caller closes in as before. Standing there instead would want nothing, so no stuck recovery
+    runs (a likely reading of warehouse-8 base episode 12, which stood 130 s about 1.5 m from its
+    goal view until the leg's time-out; not confirmed by a replay)."""
+    if backed_m >= GOAL_BACK_M or not back_clear():
+        return None, backed_m
     return back, backed_m + step_m
 
 

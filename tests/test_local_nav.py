@@ -16,12 +16,13 @@ from app.avoidance import field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, FootprintConfig, NavigatorConfig
 from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.matching import FeatureMatcher
+from app.mission import arc_for_turn
 from app.odometry import OdomPose, WheelOdometry, wrap
 from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, in_passage, through
 from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase, opening_for_bearing
 from hal.diffdrive import DiffDrive
 from hal.sim.s300_emulator import field_flags
-from hal.types import DrivePowerState, DriveStatus, Twist, WheelState
+from hal.types import DrivePowerState, DriveStatus, Scan, Twist, WheelState
 
 FP = FootprintConfig()
 # Two rooms side by side, 0..6 and 6.1..12 m, joined by a 1.2 m doorway at y 2.0..3.2.
@@ -327,3 +328,29 @@ def test_a_doorway_whose_straight_line_the_field_refuses_is_passed_turned_a_litt
     assert nudge_through(ray_cast((0.0, 0.0, 0.0), jambs), straight, cfg, FP) == straight
     wall = ray_cast((0.0, 0.0, 0.0), [(0.9, -2.0, 1.1, 2.0)])
     assert nudge_through(wall, straight, cfg, FP) == Twist(0.0, 0.0)
+
+
+def test_a_turn_the_interlock_holds_becomes_an_arc_forward_else_backward_else_standing() -> None:
+    # A jamb 0.35 m beside the axle (inside the 0.49 m turning radius): the interlock lets no turn
+    # in place through, only arcs no tighter than the radius. (warehouse-4 base episode 19 stood
+    # 120 s in a doorway commanding a turn held at zero.)
+    radius, back_speed = 0.49, -0.05
+
+    def arc(scan: Scan, twist: Twist, rear_clear: bool = True) -> Twist:
+        return arc_for_turn(
+            scan, twist, Twist(), radius, 0.4, AvoidanceConfig(), FP, back_speed, lambda t: rear_clear
+        )
+
+    jamb = (-0.3, 0.35, 0.1, 0.6)
+    turn = Twist(0.0, 0.5)
+    forward = arc(ray_cast((0.0, 0.0, 0.0), [jamb]), turn)
+    assert forward.linear > 0.0 and forward.angular > 0.0  # on, turning the way asked
+    assert forward.angular <= forward.linear / radius + 1e-9
+    # a wall across the way as well: the same turn on a slow arc backwards, if the rear is clear
+    walled = ray_cast((0.0, 0.0, 0.0), [jamb, (0.55, -2.0, 0.7, 2.0)])
+    assert arc(walled, turn) == Twist(back_speed, abs(back_speed) / radius)
+    assert arc(walled, Twist(0.0, -0.5)).angular < 0.0
+    assert arc(walled, turn, rear_clear=False) == Twist()
+    # any other twist is cut to the radius, as the interlock cuts it
+    assert arc(walled, Twist(0.1, 1.0)) == Twist(0.1, 0.1 / radius)
+    assert arc(walled, Twist(0.1, 0.1)) == Twist(0.1, 0.1)

@@ -191,3 +191,18 @@ def test_a_stuck_recovery_round_is_finished_once_begun() -> None:
     assert next_stuck_count(n, wants=True, standing=False) == 0  # moving after the round: done
     assert next_stuck_count(STUCK_CYCLES + 3, wants=False, standing=True) == 0  # nothing to do
     assert next_stuck_count(5, wants=True, standing=False) == 0  # before a recovery, a move resets
+
+
+def test_a_goal_view_seen_too_large_is_backed_away_from_then_closed_in_on() -> None:
+    from app.mission import GOAL_BACK_M, goal_back_off
+
+    back, step = Twist(-0.05, 0.0), 0.005
+    backed, cycles = 0.0, 0
+    while True:
+        twist, backed = goal_back_off(backed, step, back, lambda: True)
+        if twist is None:
+            break  # the allowance spent: the caller closes in (never stands wanting nothing)
+        assert twist == back
+        cycles += 1
+    assert abs(cycles - GOAL_BACK_M / step) <= 1 and backed >= GOAL_BACK_M  # (float sums)
+    assert goal_back_off(0.0, step, back, lambda: False) == (None, 0.0)  # nothing blind into the rear
