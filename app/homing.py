@@ -42,6 +42,7 @@ class HomingConfig:
     camera_x_m: float = 0.25  # the camera sits this far ahead of the axle, on the centre line
     keep_s: float = 60.0  # estimates older than this are dropped (odometry drifts, slowly, in one room)
     keep: int = 10  # at most this many recent estimates are kept: the nearest, most accurate vote
+    refute_m: float = 0.3  # estimates this close to a place the goal view refuted are dropped
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,20 +130,42 @@ def relative_goal_pose(
 
 
 class GoalHoming:
-    """Recent goal-pose estimates in the odometry frame, fused by a median."""
+    """Recent goal-pose estimates in the odometry frame, fused by a median; the goal once fused is
+    held until the robot refutes it (stands there and the goal view does not confirm it)."""
 
     def __init__(self, cfg: HomingConfig | None = None) -> None:
         self.cfg = cfg or HomingConfig()
         self._est: deque[GoalEstimate] = deque(maxlen=self.cfg.keep)
+        self._held: GoalEstimate | None = None  # the goal being driven to (see fused)
+        self._refuted: list[tuple[float, float]] = []  # odometry-frame places the goal is not
 
     def reset(self) -> None:
+        """A new goal: everything forgotten, the refuted places too."""
+        self.drop()
+        self._refuted.clear()
+
+    def drop(self) -> None:
+        """The estimates and the held goal are forgotten (not the refuted places)."""
         self._est.clear()
+        self._held = None
+
+    def refute(self, x: float, y: float) -> None:
+        """The robot stood at (x, y), facing the held goal's heading, and the goal view did not
+        confirm it: the goal is not there. Estimates landing near it are dropped from now on."""
+        self._refuted.append((x, y))
+        self.drop()
+
+    @property
+    def refuted(self) -> tuple[tuple[float, float], ...]:
+        return tuple(self._refuted)
 
     def add(self, now: float, pose: OdomPose, rel: tuple[float, float, float, int]) -> GoalEstimate | None:
         dx, dy, dyaw, n = rel
         if math.hypot(dx, dy) > self.cfg.max_range_m:
             return None  # the visual approach closes in first
         x, y = pose.to_odom(dx, dy)
+        if any(math.hypot(x - rx, y - ry) <= self.cfg.refute_m for rx, ry in self._refuted):
+            return None  # the same wrong solve again (see fused)
         est = GoalEstimate(now, x, y, pose.yaw + dyaw, n, math.hypot(dx, dy))
         self._est.append(est)
         return est
@@ -153,22 +176,42 @@ class GoalHoming:
         return None
 
     def fused(self, now: float) -> GoalEstimate | None:
+        """The goal: the median of the largest group of agreeing estimates, then held.
+
+        A wrong solve (a repeated texture, few inliers) lands anywhere; right ones land together.
+        But on a repeated texture (warehouse-8's yard, warehouse-4's packing room, both checkered)
+        each view direction can give its own consistent wrong group: the robot turned toward one,
+        saw another, turned toward that, for 460 s on the spot (warehouse-8 base episode 12: three
+        groups 2-5 m apart took turns, each filling the last ten estimates in one turn). So the goal
+        once fused is held: estimates agreeing with it refine it, others wait, and only
+        ``refute`` (the robot at the goal, the view not confirming it) or ``drop`` lets another
+        group be chosen."""
         while self._est and now - self._est[0].t > self.cfg.keep_s:
             self._est.popleft()
         if not self._est:
+            self._held = None
             return None
         est = list(self._est)
         xs = np.array([e.x for e in est])
         ys = np.array([e.y for e in est])
-        # A wrong solve (a repeated texture, few inliers) lands anywhere; right ones land together.
-        close = np.hypot(xs[:, None] - xs[None, :], ys[:, None] - ys[None, :]) <= self.cfg.agree_m
-        counts = close.sum(axis=1)
-        best = int(np.flatnonzero(counts == counts.max())[-1])  # the most recent of the largest groups
-        agree = close[best]
-        if int(agree.sum()) < self.cfg.min_agreeing:
-            return None  # too few estimates agree yet: keep looking
-        ref = est[best].yaw
-        yaws = np.array([ref + wrap(e.yaw - ref) for e in est])
         last = self._est[-1]
-        return GoalEstimate(last.t, float(np.median(xs[agree])), float(np.median(ys[agree])),
-                            float(np.median(yaws[agree])), last.inliers, last.range_m)
+        if self._held is not None:
+            h = self._held
+            agree = np.hypot(xs - h.x, ys - h.y) <= self.cfg.agree_m
+            ref = h.yaw
+        else:
+            close = np.hypot(xs[:, None] - xs[None, :], ys[:, None] - ys[None, :]) <= self.cfg.agree_m
+            counts = close.sum(axis=1)
+            best = int(np.flatnonzero(counts == counts.max())[-1])  # the most recent of the largest groups
+            agree = close[best]
+            ref = est[best].yaw
+            if int(agree.sum()) < self.cfg.min_agreeing:
+                return None  # too few estimates agree yet: keep looking
+        if int(agree.sum()) >= self.cfg.min_agreeing:
+            yaws = np.array([ref + wrap(e.yaw - ref) for e in est])
+            self._held = GoalEstimate(last.t, float(np.median(xs[agree])), float(np.median(ys[agree])),
+                                      float(np.median(yaws[agree])), last.inliers, last.range_m)
+        held = self._held
+        if held is None:  # (not reached: a group of min_agreeing was found or one was held)
+            return None
+        return GoalEstimate(last.t, held.x, held.y, held.yaw, last.inliers, last.range_m)

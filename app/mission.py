@@ -80,7 +80,9 @@ GOAL_FRESH_S = 1.0  # ... made within this long
 GOAL_M_S_AT = 0.25  # ... and the view scores at least this against the goal picture (~0.5 at it)
 GOAL_APPROACH_M_S = 0.2  # goal in sight, no pose estimate yet: close in at this speed
 GOAL_BACK_M = 1.5  # ... or, seen larger than in the goal picture, back off at most this far
-GOAL_STALE_S = 4.0  # at the estimate with no new estimate for this long: the estimate is dropped
+GOAL_STALE_S = 4.0  # at the estimate with no new estimate for this long: the estimate is refuted
+GOAL_REFUTE_S = 8.0  # ... or there, facing its way, this long without the stop rule taking it
+GOAL_REFUTE_AWAY_M = 0.3  # ... "there": within this of the estimate since arriving
 DRIVE_FAULT_RESET_S = 1.0  # simulated missions: a drive fault is reset this long after it appears, and again
 LOOP_GAP_S = 0.5  # no cycle for this long: past the drives' RPDO deadline (0.35 s), they stopped on their own
 
@@ -170,6 +172,7 @@ class ControlLoop:
         self._room_backed = 0.0  # m backed off for turns the field refused, since one was let through
         self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
         self._goal_backed = 0.0  # m backed off toward the goal view (seen too large) for this target
+        self._at_goal_est: float | None = None  # when the robot arrived at homing's goal estimate
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -239,6 +242,7 @@ class ControlLoop:
         self._looked = []
         self._transit_reached = False
         self._goal_backed = 0.0
+        self._at_goal_est = None
         self._room_backed = 0.0
         pose = self.odometry.pose
         self._entry = (pose.x, pose.y) if came_through else None
@@ -335,8 +339,9 @@ class ControlLoop:
         return self._in_next >= ARRIVED_CYCLES
 
     def _drop_goal_estimate(self) -> None:
-        self.homing.reset()
+        self.homing.drop()
         self._goal_est = None
+        self._at_goal_est = None
 
     def _observe_openings(self, pose: OdomPose) -> None:
         scan = self.lidar.latest()
@@ -703,15 +708,24 @@ class ControlLoop:
         pose = self.odometry.pose
         goal = self._goal_est if self._target_kind == "goal" else None
         if goal is not None:
-            if math.hypot(goal.x - pose.x, goal.y - pose.y) > GOAL_ARRIVE_M:
+            away = math.hypot(goal.x - pose.x, goal.y - pose.y)
+            if self._at_goal_est is not None and away > GOAL_REFUTE_AWAY_M:
+                self._at_goal_est = None  # (refinements of the estimate move it a few cm only)
+            if away > GOAL_ARRIVE_M:
                 return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
             if abs(wrap(goal.yaw - pose.yaw)) > GOAL_YAW_TOL_RAD:
                 return turn_to(pose, goal.yaw, self.exit_search.cfg)
-            if self.homing.latest(self._now, GOAL_STALE_S) is None:
-                # at the estimate, facing its way, and the goal view does not confirm it: the
-                # estimate was wrong; forget it and look again
-                log.info("goal_estimate_dropped", x=round(goal.x, 2), y=round(goal.y, 2))
-                self._drop_goal_estimate()
+            if self._at_goal_est is None:
+                self._at_goal_est = self._now
+            stale = self.homing.latest(self._now, GOAL_STALE_S) is None
+            if stale or self._now - self._at_goal_est >= GOAL_REFUTE_S:
+                # At the estimate, facing its way, and the goal view does not confirm it (no new
+                # estimate at all, or none the stop rule takes): the estimate was wrong. Forget it,
+                # and the place with it (a repeated texture gives the same wrong solve again).
+                log.info("goal_estimate_refuted", x=round(goal.x, 2), y=round(goal.y, 2), stale=stale)
+                self.homing.refute(goal.x, goal.y)
+                self._goal_est = None
+                self._at_goal_est = None
             return Twist()
         if self._exit is not None:
             return self._exit.twist

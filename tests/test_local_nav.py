@@ -292,6 +292,43 @@ def test_fused_goal_estimate_ignores_outliers_and_needs_agreement() -> None:
     assert homing.fused(100.0) is None  # odometry drifts: old estimates expire
 
 
+
+def test_the_goal_once_fused_is_held_until_refuted_and_a_refuted_place_stays_refuted() -> None:
+    # A repeated texture: each view direction gives its own consistent wrong solve, and each burst
+    # fills the last ten estimates (warehouse-8 base episode 12 turned between three such groups
+    # for 460 s). The first group fused is held; a burst elsewhere does not move it.
+    homing = GoalHoming(HomingConfig(min_agreeing=3, keep=10))
+    here = OdomPose()
+    t = 0.0
+
+    def burst(dx: float, dy: float, n: int = 10) -> None:
+        nonlocal t
+        for k in range(n):
+            t += 0.1
+            homing.add(t, here, (dx + 0.01 * k, dy, 0.0, 40))
+
+    burst(2.0, 0.0, 4)
+    held = homing.fused(t)
+    assert held is not None and held.x == pytest.approx(2.0, abs=0.1)
+    burst(-1.0, 3.0)  # another direction, another group, the whole buffer
+    est = homing.fused(t)
+    assert est is not None and (est.x, est.y) == pytest.approx((held.x, held.y))
+    burst(2.1, 0.05)  # the held group seen again refines it
+    est = homing.fused(t)
+    assert est is not None and est.x == pytest.approx(2.14, abs=0.05)
+    # stood there and the goal view did not confirm it: refuted; the next group is chosen, and the
+    # same wrong solve again is dropped
+    homing.refute(est.x, est.y)
+    assert homing.fused(t) is None
+    burst(2.1, 0.05)
+    assert homing.fused(t) is None
+    burst(-1.0, 3.0, 3)
+    est = homing.fused(t)
+    assert est is not None and (est.x, est.y) == pytest.approx((-0.99, 3.0), abs=0.05)
+    homing.reset()  # a new goal: the refuted places go too
+    burst(2.1, 0.05, 3)
+    assert homing.fused(t) is not None
+
 def test_a_crossed_off_opening_stays_crossed_off_when_seen_through_another() -> None:
     """warehouse-8's aisle: a doorway looked through and crossed off came back as a new candidate
     (visited twice in one leg, as openings 11 and 14): the seen-through filter dropped crossed-off
