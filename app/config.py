@@ -158,6 +158,7 @@ class NavigatorConfig:
     doorway_max_m: float = 1.9  # a doorway: echoes left and right of the robot at most this far apart
     left_room_grace_s: float = 15.0  # the room just left is on the plan this long into the next leg ...
     left_room_cycles: int = 30  # ... then this many consecutive estimates of it -> replan (a false "reached")
+    entry_confirm_cycles: int = 50  # ... unless the room entered was seen this many first: room_change_cycles
     leg_timeout_s: float = 180.0  # one target not reached in this long (interlock stops excluded) -> lost
     lost_retries: int = 3  # lost this many times with no target reached in between -> stopped
     fault_hold_s: float = 2.0  # every fault must stay clear this long before init_rotate again
@@ -311,6 +312,7 @@ POSITIVE: frozenset[str] = frozenset(
         "navigator.doorway_max_m",
         "navigator.left_room_grace_s",
         "navigator.left_room_cycles",
+        "navigator.entry_confirm_cycles",
         "navigator.leg_timeout_s",
         "navigator.lost_retries",
         "navigator.fault_hold_s",

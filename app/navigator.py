@@ -396,6 +396,7 @@ class Navigator:
         self._run_t0 = -math.inf  # when the current run began
         self._doorway_t = -math.inf  # when the scanner last saw one around the robot
         self._entered = False  # the robot's room was entered through a transit reached (not classify)
+        self._entry_confirmed = False  # ... and RoomNet has since named it entry_confirm_cycles in a row
         self._yaw: float | None = None
         self._turned = 0.0  # rad turned since init_rotate began
         self._state_s = 0.0  # active seconds in the current state
@@ -467,6 +468,8 @@ class Navigator:
             self._run_room, self._run_len, self._run_t0 = room, 1, self._now
         if obs.doorway:
             self._doorway_t = self._now
+        if self._entered and room is not None and room == self._room:
+            self._entry_confirmed |= self._run_len >= self.cfg.entry_confirm_cycles
         if est is not None and room is not None:
             self._run_p = float(est.belief[est.room])
         if obs.yaw is not None and math.isfinite(obs.yaw):
@@ -538,6 +541,7 @@ class Navigator:
     def _place_at_evidence(self) -> None:
         self._room = self._run_room
         self._entered = False  # RoomNet's word for where the robot is, no doorway passed into it
+        self._entry_confirmed = False
 
     def _adopt_plan(self) -> None:
         plan = self._plan_for(self._plan_from())
@@ -550,6 +554,7 @@ class Navigator:
     def on_enter_init_rotate(self) -> None:
         self._turned = 0.0
         self._entered = False
+        self._entry_confirmed = False
         self._plan, self._target, self._leg = (), None, 0
 
     def on_enter_seek_transit(self) -> None:
@@ -559,6 +564,7 @@ class Navigator:
     def on_enter_reached(self) -> None:
         self._room = self._plan[self._leg].dst
         self._entered = True  # through the transit's doorway, by the policy's reached rule
+        self._entry_confirmed = False
         self._leg += 1
         self._lost_count = 0
 
@@ -686,6 +692,12 @@ class Navigator:
         if room is None or self._run_len < self.cfg.replan_cycles or room in self._on_plan_rooms():
             return False
         left = room == self._left_room()
+        if left and self._entry_confirmed and self._run_len < self.cfg.room_change_cycles:
+            # RoomNet named the room entered steadily after the crossing: the crossing was real, and
+            # the room left, named again, is a misread like any other (warehouse-8 base episode 18
+            # read archive for 3 s, 66 s and 12 m into storage, replanned, and sought an archive ->
+            # storage transit in storage until the time-out) or a long way back through the door.
+            return False
         if left and self._run_len < self.cfg.left_room_cycles:
             return False  # after the grace, longer than a look back through the door: still in it
         through_door = self._doorway_t >= self._run_t0 - self.cfg.doorway_grace_s

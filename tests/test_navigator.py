@@ -512,6 +512,37 @@ def test_still_in_the_room_just_left_after_the_grace_is_a_false_reached_and_repl
     assert not [r for r in sim.nav.history if r.dest == "replan"]
 
 
+
+def test_once_the_room_entered_is_confirmed_the_room_left_is_a_misread_until_a_long_run() -> None:
+    # warehouse-8 base episode 18: 66 s and 12 m into storage, RoomNet read archive (the room just
+    # left) for 3 s; the left-room rule replanned from archive, and the robot sought an archive ->
+    # storage transit in storage until the time-out.
+    cfg = replace(
+        CFG, left_room_grace_s=3.0, left_room_cycles=8, entry_confirm_cycles=20, room_change_cycles=40
+    )
+    sim = Sim(cfg)
+    sim.to_seek("dock")
+    sim.reach("dock")
+    for _ in range(cfg.entry_confirm_cycles):  # RoomNet confirms the crossing: the aisle
+        sim.tick(estimate=estimate("aisle"))
+    for _ in range(cfg.room_change_cycles - 1):  # the dock misread, far longer than left_room_cycles
+        sim.tick(estimate=estimate("dock"))
+    assert not [r for r in sim.nav.history if r.dest == "replan"]
+    sim.tick(estimate=estimate("dock"))  # a run that long: the robot did go back
+    replan = [r for r in sim.nav.history if r.dest == "replan"][-1]
+    assert "belief: dock" in replan.reason and str(sim.nav.status.plan[0]).startswith("dock->")
+    # not confirmed (the aisle seen for less than entry_confirm_cycles): the false-reached rule
+    sim = Sim(cfg)
+    sim.to_seek("dock")
+    sim.reach("dock")
+    for _ in range(cfg.entry_confirm_cycles - 1):
+        sim.tick(estimate=estimate("aisle"))
+    steps = 0
+    while not [r for r in sim.nav.history if r.dest == "replan"] and steps < cfg.room_change_cycles:
+        sim.tick(estimate=estimate("dock"))
+        steps += 1
+    assert steps < cfg.room_change_cycles  # (after the grace, left_room_cycles of it)
+
 def test_a_look_back_through_the_doorway_after_the_grace_is_no_false_reached() -> None:
     cfg = replace(CFG, left_room_grace_s=3.0, left_room_cycles=8)
     sim = Sim(cfg)
