@@ -43,6 +43,7 @@ class HomingConfig:
     keep_s: float = 60.0  # estimates older than this are dropped (odometry drifts, slowly, in one room)
     keep: int = 10  # at most this many recent estimates are kept: the nearest, most accurate vote
     refute_m: float = 0.3  # estimates this close to a place the goal view refuted are dropped
+    hold_m: float = 1.0  # the goal once fused: only estimates this close to it refine it
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,9 +184,12 @@ class GoalHoming:
         each view direction can give its own consistent wrong group: the robot turned toward one,
         saw another, turned toward that, for 460 s on the spot (warehouse-8 base episode 12: three
         groups 2-5 m apart took turns, each filling the last ten estimates in one turn). So the goal
-        once fused is held: estimates agreeing with it refine it, others wait, and only
-        ``refute`` (the robot at the goal, the view not confirming it) or ``drop`` lets another
-        group be chosen."""
+        once fused is held: only estimates within ``hold_m`` of it vote (the largest group among
+        them refines it, as before), others wait, and only ``refute`` (the robot at the goal, the
+        view not confirming it) or ``drop`` lets a group elsewhere be chosen. (A first version
+        held to the estimates within agree_m of the held goal only: in warehouse-8 base episode 5
+        the robot then dithered at its goal for 60 s, each refinement moving the held goal 0.1-0.2
+        m, past the arrival radius, and the episode took 380 s against 142 s.)"""
         while self._est and now - self._est[0].t > self.cfg.keep_s:
             self._est.popleft()
         if not self._est:
@@ -195,23 +199,22 @@ class GoalHoming:
         xs = np.array([e.x for e in est])
         ys = np.array([e.y for e in est])
         last = self._est[-1]
-        if self._held is not None:
-            h = self._held
-            agree = np.hypot(xs - h.x, ys - h.y) <= self.cfg.agree_m
-            ref = h.yaw
-        else:
-            close = np.hypot(xs[:, None] - xs[None, :], ys[:, None] - ys[None, :]) <= self.cfg.agree_m
-            counts = close.sum(axis=1)
-            best = int(np.flatnonzero(counts == counts.max())[-1])  # the most recent of the largest groups
-            agree = close[best]
-            ref = est[best].yaw
-            if int(agree.sum()) < self.cfg.min_agreeing:
-                return None  # too few estimates agree yet: keep looking
-        if int(agree.sum()) >= self.cfg.min_agreeing:
-            yaws = np.array([ref + wrap(e.yaw - ref) for e in est])
-            self._held = GoalEstimate(last.t, float(np.median(xs[agree])), float(np.median(ys[agree])),
-                                      float(np.median(yaws[agree])), last.inliers, last.range_m)
         held = self._held
-        if held is None:  # (not reached: a group of min_agreeing was found or one was held)
-            return None
+        # held: only the estimates near it vote (the refinements of the last metre go on as before)
+        near = np.ones(len(est), bool)
+        if held is not None:
+            near = np.hypot(xs - held.x, ys - held.y) <= self.cfg.hold_m
+        close = np.hypot(xs[:, None] - xs[None, :], ys[:, None] - ys[None, :]) <= self.cfg.agree_m
+        close &= near[None, :] & near[:, None]
+        counts = close.sum(axis=1)
+        best = int(np.flatnonzero(counts == counts.max())[-1])  # the most recent of the largest groups
+        agree = close[best]
+        if int(agree.sum()) >= self.cfg.min_agreeing:
+            ref = est[best].yaw
+            yaws = np.array([ref + wrap(e.yaw - ref) for e in est])
+            held = GoalEstimate(last.t, float(np.median(xs[agree])), float(np.median(ys[agree])),
+                                float(np.median(yaws[agree])), last.inliers, last.range_m)
+            self._held = held
+        if held is None:
+            return None  # too few estimates agree yet: keep looking
         return GoalEstimate(last.t, held.x, held.y, held.yaw, last.inliers, last.range_m)
