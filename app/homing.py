@@ -156,10 +156,6 @@ class GoalHoming:
         self._refuted.append((x, y))
         self.drop()
 
-    @property
-    def refuted(self) -> tuple[tuple[float, float], ...]:
-        return tuple(self._refuted)
-
     def add(self, now: float, pose: OdomPose, rel: tuple[float, float, float, int]) -> GoalEstimate | None:
         dx, dy, dyaw, n = rel
         if math.hypot(dx, dy) > self.cfg.max_range_m:

@@ -710,7 +710,7 @@ class ControlLoop:
         if goal is not None:
             away = math.hypot(goal.x - pose.x, goal.y - pose.y)
             if self._at_goal_est is not None and away > GOAL_REFUTE_AWAY_M:
-                self._at_goal_est = None  # (refinements of the estimate move it a few cm only)
+                self._at_goal_est = None  # (refinements of the held estimate move it 0.1-0.2 m)
             if away > GOAL_ARRIVE_M:
                 return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
             if abs(wrap(goal.yaw - pose.yaw)) > GOAL_YAW_TOL_RAD:
@@ -724,8 +724,7 @@ class ControlLoop:
                 # and the place with it (a repeated texture gives the same wrong solve again).
                 log.info("goal_estimate_refuted", x=round(goal.x, 2), y=round(goal.y, 2), stale=stale)
                 self.homing.refute(goal.x, goal.y)
-                self._goal_est = None
-                self._at_goal_est = None
+                self._drop_goal_estimate()
             return Twist()
         if self._exit is not None:
             return self._exit.twist
@@ -875,9 +874,9 @@ def goal_back_off(
     farther (warehouse-4 base episode 19 drove 1 m from its goal back into the office doorway, its
     scale ratio rising from 1.18 to 1.32): back off slowly (``back``, ``step_m`` a cycle) where
     ``back_clear``, GOAL_BACK_M in all. None once that is spent or the rear is not clear: the
-    caller closes in as before. Standing there instead would want nothing, so no stuck recovery
-    runs (a likely reading of warehouse-8 base episode 12, which stood 130 s about 1.5 m from its
-    goal view until the leg's time-out; not confirmed by a replay)."""
+    caller closes in as before, since standing there instead would want nothing and no stuck
+    recovery would run. (Session 10 took such standing for the cause of warehouse-8 base episode
+    12; the replay showed homing's goal jumping between wrong solves: see GoalHoming.fused.)"""
     if backed_m >= GOAL_BACK_M or not back_clear():
         return None, backed_m
     return back, backed_m + step_m

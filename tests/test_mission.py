@@ -198,7 +198,7 @@ def test_a_goal_view_seen_too_large_is_backed_away_from_then_closed_in_on() -> N
 
     back, step = Twist(-0.05, 0.0), 0.005
     backed, cycles = 0.0, 0
-    while True:
+    for _ in range(10 * math.ceil(GOAL_BACK_M / step)):  # bounded: a function that never stops fails
         twist, backed = goal_back_off(backed, step, back, lambda: True)
         if twist is None:
             break  # the allowance spent: the caller closes in (never stands wanting nothing)
