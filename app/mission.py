@@ -689,7 +689,7 @@ class ControlLoop:
         back = self._slow_back()
         twist, self._room_backed = make_room(
             turn, guarded, self._room_backed, abs(back.linear) * CYCLE_S, back,
-            lambda: self._recovery_clear(back),
+            lambda: self._recovery_clear(back), turn_in_place=self._turn_in_place,
         )
         return twist
 
@@ -807,7 +807,8 @@ class ControlLoop:
 
 
 def make_room(
-    turn: Twist, guarded: Twist, backed_m: float, step_m: float, back: Twist, back_clear: Callable[[], bool]
+    turn: Twist, guarded: Twist, backed_m: float, step_m: float, back: Twist, back_clear: Callable[[], bool],
+    *, turn_in_place: bool = True,
 ) -> tuple[Twist, float]:
     """The twist for a cycle whose command ``turn`` the field guard made ``guarded``, and the
     distance backed off so far for refused turns.
@@ -819,9 +820,16 @@ def make_room(
     (warehouse-4 base episode 19 stood 15 s in front of a jamb, its turn toward the doorway
     refused, until the stuck recovery's back-off); beyond that the stuck recovery takes over. The
     allowance is for the distance backed, not for the way from where it began: turning to a goal's
-    heading beside a wall, backing off and driving back to the goal went round for 100 s."""
+    heading beside a wall, backing off and driving back to the goal went round for 100 s.
+
+    The room is made only when the turn goes out as a turn in place: where the interlock allows none
+    (``turn_in_place`` False: an echo inside the turning radius) the field's let-through turn becomes
+    an arc, and renewing the allowance then shuttled the robot for 140 s between a shelf and a box,
+    3 cm forward on the arc and 3.5 cm back each second, its blind rear touching the box 18 times
+    (warehouse-8 obstacles episode 0)."""
     if guarded.linear == 0.0 and guarded.angular != 0.0:
-        return guarded, 0.0  # a turn in place let through: the room was made
+        # a turn in place let through: the room was made, if the interlock lets it turn in place
+        return guarded, 0.0 if turn_in_place else backed_m
     refused = turn.linear == 0.0 and turn.angular != 0.0 and guarded == Twist()
     if not refused or backed_m >= MAKE_ROOM_M or not back_clear():
         return guarded, backed_m

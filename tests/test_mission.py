@@ -150,7 +150,8 @@ def test_a_search_turn_does_not_swing_the_rear_into_the_wall_it_cannot_see() -> 
 
 def test_a_turn_the_field_refuses_is_made_room_for_by_backing_off() -> None:
     """A turn in place cut to nothing by the field guard: back off, MAKE_ROOM_M in all, and only
-    where the rear is clear; a turn in place let through renews the allowance."""
+    where the rear is clear; a turn in place let through, by the field and the interlock, renews the
+    allowance."""
     from app.mission import MAKE_ROOM_M, make_room
 
     turn, stop, back = Twist(0.0, 0.6), Twist(0.0, 0.0), Twist(-0.05, 0.0)
@@ -169,6 +170,10 @@ def test_a_turn_the_field_refuses_is_made_room_for_by_backing_off() -> None:
         assert make_room(Twist(0.1, 0.3), Twist(0.1, 0.3), backed, step, back, clear)[1] == backed
     assert cycles == round(MAKE_ROOM_M / step) and backed >= MAKE_ROOM_M
     assert make_room(turn, turn, backed, step, back, clear) == (turn, 0.0)  # let through: renewed
+    # let through by the field but not by the interlock (an echo inside the turning radius): the
+    # turn goes out as an arc, no room was made, and the allowance is not renewed
+    assert make_room(turn, turn, backed, step, back, clear, turn_in_place=False) == (turn, backed)
+    assert make_room(turn, stop, backed, step, back, clear, turn_in_place=False) == (stop, backed)
     forward = Twist(0.2, 0.0)
     assert make_room(forward, stop, 0.1, step, back, clear) == (stop, 0.1)  # no turn: no backing
 
