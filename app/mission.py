@@ -28,6 +28,7 @@ from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan
 from app.config import AvoidanceConfig, Config, FootprintConfig
 from app.goal import Goal
 from app.homing import GoalEstimate, GoalHoming, HomingConfig, relative_goal_pose
+from app.local_plan import carrot
 from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
 from app.navigator import Mode, NavCommand, Navigator, Observation, Target, TargetReport
@@ -37,7 +38,7 @@ from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear
 from app.safety import SafetyInterlock, SafetyState, turning_radius
-from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
+from app.seek import DoorPass, ExitCommand, ExitSearch, SeekPhase, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
 from hal.diffdrive import DiffDrive
 from hal.types import Camera, FloatArray, Frame, HalTimeout, Lidar, Scan, Twist
@@ -57,6 +58,9 @@ TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while 
 VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a search vantage point is
 #                      given up after two rounds of that recovery (10 s)
 MAKE_ROOM_M = 0.3  # a turn in place the field refuses: back off at most this far to make room for it
+PLAN_RADIUS_M = 3.0  # the local plan's grid reaches this far each way from the robot ...
+PLAN_EVERY_S = 0.5  # ... is renewed this often (9 ms on this machine's core) ...
+PLAN_NEAR_M = 0.5  # ... and not used for the last this of the way (the point is in plain view)
 RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
 ENTRY_BEHIND_M = 0.5  # search vantage points must lie this far ahead of the entry doorway's plane
@@ -185,6 +189,8 @@ class ControlLoop:
         self._goal_streak = 0
         self._now = 0.0
         self._open_heading = 0.0  # avoidance's last open heading (rad, left positive)
+        # the local plan's last carrot: (when, the point it led to, the carrot), odometry frame
+        self._plan: tuple[float, tuple[float, float], tuple[float, float]] | None = None
         self._goal_est: GoalEstimate | None = None  # homing's fused estimate, this tick
         # While a drive reports a fault, a CiA-402 fault reset every this many seconds (None: the
         # service's re-activation recovers instead); the interlock re-enables once it is clear.
@@ -727,9 +733,12 @@ class ControlLoop:
                 self._drop_goal_estimate()
             return Twist()
         if self._exit is not None:
+            if self._exit.phase is SeekPhase.GO:
+                ax, ay = self._exit.opening.approach_point(self.openings.cfg.approach_m)
+                return drive_to(pose, *self._planned(pose, ax, ay), self.exit_search.cfg)
             return self._exit.twist
         if self._vantage is not None:
-            return drive_to(pose, *self._vantage, self.exit_search.cfg)
+            return drive_to(pose, *self._planned(pose, *self._vantage), self.exit_search.cfg)
         if self._passing is not None:
             twist, self._passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
             return twist
@@ -745,6 +754,29 @@ class ControlLoop:
             v = GOAL_APPROACH_M_S * max(0.0, math.cos(b))
             return Twist(v, steer(match, self.cfg.policy))
         return visual_twist(match, decision, self.cfg.policy)
+
+    def _planned(self, pose: OdomPose, x: float, y: float) -> tuple[float, float]:
+        """Where to head for on the way to (x, y), odometry frame: the local plan's carrot round
+        what the scanner sees and the remembered rear (app.local_plan), renewed every PLAN_EVERY_S
+        or for a new point; (x, y) itself once within PLAN_NEAR_M."""
+        if math.hypot(x - pose.x, y - pose.y) <= PLAN_NEAR_M:
+            return x, y
+        plan = self._plan
+        if plan is not None and self._now - plan[0] < PLAN_EVERY_S and math.dist(plan[1], (x, y)) < 0.2:
+            return plan[2]
+        scan = self.lidar.latest()
+        fp = self.cfg.safety.footprint
+        pts = self.rear.points(pose)
+        if scan is not None:
+            pts = np.concatenate((pts, scan_points(scan, fp, PLAN_RADIUS_M + 1.0, thin=2)))
+        gx, gy = pose.to_robot(x, y)
+        cx, cy = carrot(pts, (gx, gy), radius_m=PLAN_RADIUS_M)
+        point = pose.to_odom(cx, cy)
+        if math.dist(point, (x, y)) > 1e-6 and (plan is None or math.dist(plan[2], point) > 0.3):
+            via = (round(point[0], 2), round(point[1], 2))
+            log.debug("local_plan_detour", x=round(x, 2), y=round(y, 2), via=via)
+        self._plan = (self._now, (x, y), point)
+        return point
 
     def _back_to_goal_view(self) -> Twist | None:
         """The goal view seen larger than in the goal picture: back away from it (see goal_back_off)."""
