@@ -191,6 +191,7 @@ class ControlLoop:
         self._open_heading = 0.0  # avoidance's last open heading (rad, left positive)
         # the local plan's last carrot: (when, the point it led to, the carrot), odometry frame
         self._plan: tuple[float, tuple[float, float], tuple[float, float]] | None = None
+        self._plan_ms = 0.0  # what renewing it took this tick
         self._goal_est: GoalEstimate | None = None  # homing's fused estimate, this tick
         # While a drive reports a fault, a CiA-402 fault reset every this many seconds (None: the
         # service's re-activation recovers instead); the interlock re-enables once it is clear.
@@ -575,9 +576,12 @@ class ControlLoop:
         self._command = cmd
         t4 = time.perf_counter()
         timings["navigator"] = (t4 - t3) * 1e3
+        self._plan_ms = 0.0
         twist = self._twist_for(cmd, match, extras)
         t5 = time.perf_counter()
         timings["policy+avoidance"] = (t5 - t4) * 1e3
+        if self._plan_ms:
+            timings["local_plan"] = self._plan_ms  # part of policy+avoidance, on the ticks it ran
         self.drive.command(*self.kin.to_wheels(twist))
         self._twist = twist
         t6 = time.perf_counter()
@@ -674,7 +678,10 @@ class ControlLoop:
         twist = self._unstick(desired, Twist() if refused else twist)
         # Every move, backwards too, keeps the field off what is beside the robot: reversing or
         # turning on a backward arc brings an echo beside the front corners into the field, and an
-        # echo left inside it holds the drives stopped for as long as it stays there.
+        # echo left inside it holds the drives stopped for as long as it stays there. (The guard is
+        # idempotent: a twist it already let through this cycle is not judged twice.)
+        if twist == guarded:
+            return twist
         return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
 
     def _arc_for_turn(self, scan: Scan, twist: Twist) -> Twist:
@@ -770,7 +777,9 @@ class ControlLoop:
         if scan is not None:
             pts = np.concatenate((pts, scan_points(scan, fp, PLAN_RADIUS_M + 1.0, thin=2)))
         gx, gy = pose.to_robot(x, y)
+        t0 = time.perf_counter()
         cx, cy = carrot(pts, (gx, gy), radius_m=PLAN_RADIUS_M)
+        self._plan_ms = (time.perf_counter() - t0) * 1e3
         point = pose.to_odom(cx, cy)
         if math.dist(point, (x, y)) > 1e-6 and (plan is None or math.dist(plan[2], point) > 0.3):
             via = (round(point[0], 2), round(point[1], 2))

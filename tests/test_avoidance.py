@@ -178,3 +178,19 @@ def test_turns_in_place_only_when_the_corners_clear() -> None:
     hemmed = avoid(ray_cast((0.0, 0.0, 0.0), corner), desired, Twist(0.0, 0.3), CFG, FP)
     assert hemmed.twist.angular <= 0 or hemmed.blocked
 
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_field_guard_lets_through_again_what_it_let_through(seed: int) -> None:
+    """The control loop does not judge a twist twice in a cycle (app/mission.py::_twist_for): that
+    holds only if the guard is idempotent, halved twists and refusals included."""
+    rng = np.random.default_rng(seed)
+    boxes = [(float(x), float(y), float(x) + 0.3, float(y) + 0.3)
+             for x, y in rng.uniform([0.8, -0.9], [1.6, 0.9], size=(6, 2))]
+    scan = ray_cast((0.0, 0.0, 0.0), boxes)
+    outcomes = set()
+    for v, w in rng.uniform([-0.1, -0.8], [0.6, 0.8], size=(60, 2)):
+        once = field_guard(scan, Twist(float(v), float(w)), CFG, FP)
+        assert field_guard(scan, once, CFG, FP) == once
+        outcomes.add("stop" if once == Twist() else "full" if once == Twist(float(v), float(w)) else "cut")
+    assert "full" in outcomes and len(outcomes) >= 2  # the scene lets some through and refuses some

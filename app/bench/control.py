@@ -6,7 +6,8 @@ with ``time.perf_counter`` in this process: the camera read (in the simulator: t
 RoomNet (backbone + head + graph constraint, onnxruntime with one thread), ORB on the frame, the
 drive feedback in (interlock poll, CiA-402 client update, odometry), doorway candidates from the
 scan, matching against the target + the policy's rules and goal homing, the navigator, the
-twist (avoidance's dynamic window, the field guard) and the command out through the interlock.
+twist (avoidance's dynamic window, the field guard, and on the ticks that renew it the local
+plan, also shown on its own) and the command out through the interlock.
 The baseline is the control period: the ratio says how much of the 100 ms budget a tick uses.
 """
 
@@ -32,10 +33,12 @@ def main(cfg: Config, quick: bool = False) -> str:
     goal_pose, image = demo_goal(map_dir, site, None)
     samples: dict[str, list[float]] = {s: [] for s in STAGES}
     states: dict[str, int] = {}
+    plan_ms: list[float] = []  # the local plan, on the ticks that renewed it (inside policy+avoidance)
 
     def cycle(r: CycleReport) -> None:
         for s in STAGES:
             samples[s].append(r.timings_ms.get(s, 0.0))
+        plan_ms.append(r.timings_ms.get("local_plan", 0.0))
         states[r.state] = states.get(r.state, 0) + 1
 
     sim_s = 30.0 if quick else 150.0
@@ -43,6 +46,7 @@ def main(cfg: Config, quick: bool = False) -> str:
                     goal_pose=(goal_pose.x, goal_pose.y), max_time_s=sim_s, on_cycle=cycle)
     rows = []
     budget = 100.0
+    plans = [t for t in plan_ms if t > 0.0]
     for s in STAGES:
         a = np.asarray(samples[s][5:])  # the first ticks load the sessions' caches
         if a.size == 0:
@@ -50,6 +54,10 @@ def main(cfg: Config, quick: bool = False) -> str:
         med, p95 = float(np.median(a)), float(np.percentile(a, 95))
         note = f"{100 * med / budget:.1f} % of the 100 ms control period" if s == "total" else ""
         rows.append(BenchRow(s, med, p95, "ms", note))
+    if plans:
+        a = np.asarray(plans)
+        rows.append(BenchRow("local_plan", float(np.median(a)), float(np.percentile(a, 95)), "ms",
+                             f"inside policy+avoidance, on the {a.size} ticks that renewed it"))
     ticks = sum(states.values())
     title = (
         f"roomnav bench control: {ticks} ticks of the demo mission ({sim_s:.0f} s simulated, lock-step; "
