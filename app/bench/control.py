@@ -58,9 +58,47 @@ def main(cfg: Config, quick: bool = False) -> str:
         a = np.asarray(plans)
         rows.append(BenchRow("local_plan", float(np.median(a)), float(np.percentile(a, 95)), "ms",
                              f"inside policy+avoidance, on the {a.size} ticks that renewed it"))
+    detour = _detour_plan_ms(20 if quick else 50)
+    rows.append(BenchRow("local_plan (detour)", float(np.median(detour)), float(np.percentile(detour, 95)),
+                         "ms", "a way round rack-3's end (warehouse-8 storage), planned from scratch"))
     ticks = sum(states.values())
     title = (
         f"roomnav bench control: {ticks} ticks of the demo mission ({sim_s:.0f} s simulated, lock-step; "
         f"states: {', '.join(f'{k} {v}' for k, v in states.items())})"
     )
     return render(title, rows)
+
+
+def _detour_plan_ms(runs: int) -> list[float]:
+    """The local plan's worst case: the straight line is not clear and the wavefront runs. The scene
+    is warehouse-8's storage as base episode 2 met it (tests/test_local_plan.py): rack-3's end
+    0.3 m to the left, the north wall 1.6 m to the right, the archive doorway's approach point 3 m
+    beyond the rack's corner; echoes every 3 cm within 4 m, as the scanner gives them."""
+    import math
+    import time
+
+    from app.local_plan import carrot
+    from app.mission import PLAN_RADIUS_M
+
+    rx, ry, yaw = 14.57, 13.32, 2.81
+    edge = np.arange(9.0, 14.0, 0.03)
+    side = np.arange(12.15, 13.05, 0.03)
+    wall = np.arange(8.0, 24.0, 0.03)
+    world = np.concatenate((
+        np.column_stack((edge, np.full_like(edge, 13.05))),
+        np.column_stack((edge, np.full_like(edge, 12.15))),
+        np.column_stack((np.full_like(side, 14.0), side)),
+        np.column_stack((wall, np.full_like(wall, 14.9))),
+    ))
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = world[:, 0] - rx, world[:, 1] - ry
+    pts = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < 4.0]
+    gx, gy = 11.73 - rx, 13.9 - ry
+    goal = (c * gx + s * gy, -s * gx + c * gy)
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        carrot(pts, goal, radius_m=PLAN_RADIUS_M)
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
