@@ -94,26 +94,53 @@ def test_kidnapped_robot_replans_from_the_room_it_finds_itself_in() -> None:
 
 
 def replay_episode(
-    world: str, index: int, *, max_time_s: float
+    world: str, index: int, *, max_time_s: float, variant: str = "base"
 ) -> tuple[Episode, MissionResult, list[MutableMapping[str, Any]]]:
-    """A base episode of `roomnav eval missions` (seed 0, variants base and obstacles, as the
-    evaluations that found the case), run alone: (episode, result, captured log events)."""
+    """An episode of `roomnav eval missions` (seed 0; a base one as planned with variants base and
+    obstacles, another variant's as planned with that variant alone: as the evaluations that found
+    the case), run alone: (episode, result, captured log events)."""
     import structlog
 
     from app.config import load_config
     from app.eval_missions import _goal_view, plan_episodes
 
-    ep = next(e for e in plan_episodes(world, ["base", "obstacles"], index + 1, 0)
-              if e.index == index and e.variant == "base")
+    variants = ["base", "obstacles"] if variant == "base" else [variant]
+    ep = next(e for e in plan_episodes(world, variants, index + 1, 0)
+              if e.index == index and e.variant == variant)
     map_dir = demo_map_dir(world)
     cfg = load_config(map_dir / "roomnav.toml" if (map_dir / "roomnav.toml").is_file() else None)
     goal_pose, image = _goal_view(ep, map_dir, cfg)
     with structlog.testing.capture_logs() as logs:
         result = run_sim_mission(
-            cfg, map_dir, world=world, variant=None, start=Pose2D(*ep.start), goal_image=image,
+            cfg, map_dir, world=world, variant=None if variant == "base" else variant,
+            start=Pose2D(*ep.start), goal_image=image,
             goal_pose=(goal_pose.x, goal_pose.y), max_time_s=max_time_s, seed=ep.seed,
         )
     return ep, result, logs
+
+
+@pytest.mark.slow
+def test_beside_a_box_the_robot_does_not_shuttle_its_blind_rear_onto_it() -> None:
+    """warehouse-8 obstacles, episode 0 (storage -> yard): from 120 s the robot stands between
+    rack-2 and the variant's box, wanting a turn in place the interlock holds. On 2f476aa the
+    make-room allowance, renewed each time the field let the turn through as an arc, shuttled it
+    3 cm forward and 3.5 cm back every second, its blind rear touching the box 18 times from 260 s
+    on. The allowance is renewed only by a turn in place now."""
+    ep, result, _ = replay_episode("warehouse-8", 0, max_time_s=275.0, variant="obstacles")
+    assert (ep.start_room, ep.goal_room) == ("storage", "yard")
+    assert result.collisions == 0
+
+
+@pytest.mark.slow
+def test_round_the_shelf_end_to_the_doorway_behind_it() -> None:
+    """warehouse-8 base, episode 2 (dock-b -> archive): the archive doorway's approach point lies
+    beyond rack-3's east end; with the dynamic window alone the robot stood at the rack's corner
+    until the time-out on every commit measured. With the local plan it goes round and through."""
+    ep, result, logs = replay_episode("warehouse-8", 2, max_time_s=175.0)
+    assert (ep.start_room, ep.goal_room) == ("dock-b", "archive")
+    reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
+    assert any("storage->archive" in r for r in reached) or result.success, reached
+    assert result.success and result.collisions == 0, (result.final_state, result.reason)
 
 
 @pytest.mark.slow
