@@ -30,6 +30,7 @@ FloatArray = npt.NDArray[np.float64]
 LETHAL = 200.0  # cost multiplier for a cell within lethal_m of an echo (finite: a robot already
 #                 that close must still find the way out)
 SOFT = 3.0  # ... rising to 1 + SOFT at lethal_m along the ramp from soft_m
+RADIUS_M = 3.0  # the grid reaches this far each way from the robot (6 m square)
 _STEPS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
 
@@ -84,7 +85,7 @@ def carrot(
     points: FloatArray,
     goal: tuple[float, float],
     *,
-    radius_m: float = 4.0,
+    radius_m: float = RADIUS_M,
     cell_m: float = 0.1,
     lethal_m: float = 0.45,
     soft_m: float = 0.9,
@@ -93,7 +94,7 @@ def carrot(
     """The point (axle frame) to head for on the way to ``goal`` (axle frame) round the echoes
     ``points`` (axle frame, (n, 2))."""
     gx, gy = goal
-    if points.shape[0] == 0 or _line_clear(points, 0.0, 0.0, gx, gy, lethal_m):
+    if points.shape[0] == 0 or _line_clear(points, gx, gy, lethal_m):
         return goal  # nothing in the way: the goal itself
     n = round(2 * radius_m / cell_m)
     d = clearance_grid(points, n, cell_m, radius_m, soft_m)
@@ -127,21 +128,20 @@ def carrot(
     # the farthest point of the path the robot sees along a clear straight line
     for y, x in reversed(path[1:]):
         px, py = float(centres[x]), float(centres[y])
-        if _line_clear(points, 0.0, 0.0, px, py, lethal_m):
+        if _line_clear(points, px, py, lethal_m):
             return px, py
     y, x = path[min(len(path) - 1, 3)]
     return float(centres[x]), float(centres[y])
 
 
-def _line_clear(points: FloatArray, x0: float, y0: float, x1: float, y1: float, clear_m: float) -> bool:
-    """No echo within ``clear_m`` of the segment, apart from those within ``clear_m`` of its start
-    (the robot may stand close to a wall it is leaving)."""
-    vx, vy = x1 - x0, y1 - y0
-    ln2 = vx * vx + vy * vy
+def _line_clear(points: FloatArray, x1: float, y1: float, clear_m: float) -> bool:
+    """No echo within ``clear_m`` of the segment from the robot (the origin) to (x1, y1), apart
+    from those within ``clear_m`` of the robot (it may stand close to a wall it is leaving)."""
+    ln2 = x1 * x1 + y1 * y1
     if ln2 < 1e-12:
         return True
-    px, py = points[:, 0] - x0, points[:, 1] - y0
-    t = np.clip((px * vx + py * vy) / ln2, 0.0, 1.0)
-    dist = np.hypot(px - t * vx, py - t * vy)
+    px, py = points[:, 0], points[:, 1]
+    t = np.clip((px * x1 + py * y1) / ln2, 0.0, 1.0)
+    dist = np.hypot(px - t * x1, py - t * y1)
     near_start = np.hypot(px, py) < clear_m
     return not bool(np.any((dist < clear_m) & ~near_start))

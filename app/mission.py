@@ -28,6 +28,7 @@ from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan
 from app.config import AvoidanceConfig, Config, FootprintConfig
 from app.goal import Goal
 from app.homing import GoalEstimate, GoalHoming, HomingConfig, relative_goal_pose
+from app.local_plan import RADIUS_M as PLAN_RADIUS_M
 from app.local_plan import carrot
 from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
@@ -38,7 +39,7 @@ from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear
 from app.safety import SafetyInterlock, SafetyState, turning_radius
-from app.seek import DoorPass, ExitCommand, ExitSearch, SeekPhase, drive_to, opening_for_bearing, turn_to
+from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
 from hal.diffdrive import DiffDrive
 from hal.types import Camera, FloatArray, Frame, HalTimeout, Lidar, Scan, Twist
@@ -58,8 +59,7 @@ TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while 
 VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a search vantage point is
 #                      given up after two rounds of that recovery (10 s)
 MAKE_ROOM_M = 0.3  # a turn in place the field refuses: back off at most this far to make room for it
-PLAN_RADIUS_M = 3.0  # the local plan's grid reaches this far each way from the robot ...
-PLAN_EVERY_S = 0.5  # ... is renewed this often (9 ms on this machine's core) ...
+PLAN_EVERY_S = 0.5  # the local plan is renewed this often (9 ms on this machine's core) ...
 PLAN_NEAR_M = 0.5  # ... and not used for the last this of the way (the point is in plain view)
 RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
@@ -740,9 +740,8 @@ class ControlLoop:
                 self._drop_goal_estimate()
             return Twist()
         if self._exit is not None:
-            if self._exit.phase is SeekPhase.GO:
-                ax, ay = self._exit.opening.approach_point(self.openings.cfg.approach_m)
-                return drive_to(pose, *self._planned(pose, ax, ay), self.exit_search.cfg)
+            if self._exit.goal is not None:  # going to the approach point: by way of the local plan
+                return drive_to(pose, *self._planned(pose, *self._exit.goal), self.exit_search.cfg)
             return self._exit.twist
         if self._vantage is not None:
             return drive_to(pose, *self._planned(pose, *self._vantage), self.exit_search.cfg)
@@ -778,7 +777,7 @@ class ControlLoop:
             pts = np.concatenate((pts, scan_points(scan, fp, PLAN_RADIUS_M + 1.0, thin=2)))
         gx, gy = pose.to_robot(x, y)
         t0 = time.perf_counter()
-        cx, cy = carrot(pts, (gx, gy), radius_m=PLAN_RADIUS_M)
+        cx, cy = carrot(pts, (gx, gy))
         self._plan_ms = (time.perf_counter() - t0) * 1e3
         point = pose.to_odom(cx, cy)
         if math.dist(point, (x, y)) > 1e-6 and (plan is None or math.dist(plan[2], point) > 0.3):

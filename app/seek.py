@@ -64,6 +64,7 @@ class ExitCommand:
     phase: SeekPhase
     opening: Opening
     twist: Twist  # before obstacle avoidance
+    goal: tuple[float, float] | None = None  # GO: the approach point driven to (odometry frame)
 
 
 def turn_to(pose: OdomPose, yaw: float, cfg: SeekConfig) -> Twist:
@@ -117,7 +118,7 @@ class ExitSearch:
             elif now - self._since > cfg.go_timeout_s:
                 return self._cross_off(now, pose, memory, opening)
             else:
-                return ExitCommand(SeekPhase.GO, opening, drive_to(pose, ax, ay, cfg))
+                return ExitCommand(SeekPhase.GO, opening, drive_to(pose, ax, ay, cfg), (ax, ay))
         if self._phase is SeekPhase.FACE:
             if abs(wrap(opening.facing_yaw - pose.yaw)) <= cfg.face_tol_rad or now - self._since > 10.0:
                 self._phase, self._since = SeekPhase.LOOK, now

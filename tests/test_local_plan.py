@@ -12,24 +12,14 @@ import math
 import numpy as np
 import pytest
 
+from app.bench.control import ARCHIVE_APPROACH as APPROACH
+from app.bench.control import EPISODE2_STAND, rack3_echoes
+from app.bench.control import RACK3 as RACK
 from app.local_plan import carrot, clearance_grid, cost_to_go
-
-RACK = (9.0, 12.15, 14.0, 13.05)  # rack-3: x0, y0, x1, y1
-NORTH_WALL_Y = 14.9
-APPROACH = (11.73, 13.9)  # the archive doorway's approach point
-
-
-def outline(x0: float, y0: float, x1: float, y1: float, step: float = 0.03) -> np.ndarray:
-    xs, ys = np.arange(x0, x1 + 1e-9, step), np.arange(y0, y1 + 1e-9, step)
-    return np.concatenate([
-        np.column_stack((xs, np.full_like(xs, y0))), np.column_stack((xs, np.full_like(xs, y1))),
-        np.column_stack((np.full_like(ys, x0), ys)), np.column_stack((np.full_like(ys, x1), ys)),
-    ])
 
 
 def storage() -> np.ndarray:
-    wall = np.arange(8.0, 24.0, 0.03)
-    return np.concatenate((outline(*RACK), np.column_stack((wall, np.full_like(wall, NORTH_WALL_Y)))))
+    return rack3_echoes()
 
 
 def to_axle(world: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
@@ -65,7 +55,7 @@ def test_round_the_shelf_end_to_the_doorway_never_grazing_it() -> None:
     """From where episode 2 stood, following the carrots (a step of 0.2 m toward each, as the robot
     would drive) reaches the approach point, round the rack's corner, at least 0.4 m from it."""
     world = storage()
-    pose = (14.57, 13.32, 2.81)
+    pose = EPISODE2_STAND
     straight = carrot(seen(world, pose), tuple(to_axle(np.array([APPROACH]), pose)[0]))
     assert straight != tuple(to_axle(np.array([APPROACH]), pose)[0])  # the straight line grazes it
     closest = math.inf
@@ -94,7 +84,8 @@ def test_a_far_goal_behind_a_wall_is_reached_through_its_gap() -> None:
 
 def test_standing_close_to_a_wall_still_gives_a_way_on() -> None:
     wall = np.column_stack((np.arange(-2.0, 3.0, 0.03), np.full(167, 0.3)))  # 0.3 m left: within lethal
-    cx, cy = carrot(wall, (2.5, 0.8))  # the goal is past the wall's far end, on its far side
+    # the goal is on the wall's far side, 0.5 m short of its end: a 4 m grid sees round that end
+    cx, cy = carrot(wall, (2.5, 0.8), radius_m=4.0)
     assert cx > 0.0 and cy < 0.3  # ahead, on this side, away from the wall
     assert np.isfinite([cx, cy]).all()
 

@@ -14,9 +14,12 @@ The baseline is the control period: the ratio says how much of the 100 ms budget
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from app.bench import BenchRow, render
 from app.config import Config
+
+FloatArray = npt.NDArray[np.float64]
 
 STAGES = (
     "camera", "perception", "features", "drive_in", "openings", "matching", "navigator",
@@ -69,36 +72,45 @@ def main(cfg: Config, quick: bool = False) -> str:
     return render(title, rows)
 
 
+RACK3 = (9.0, 12.15, 14.0, 13.05)  # warehouse-8 storage's rack-3: x0, y0, x1, y1
+NORTH_WALL_Y = 14.9  # storage's north wall
+ARCHIVE_APPROACH = (11.73, 13.9)  # the archive doorway's approach point
+EPISODE2_STAND = (14.57, 13.32, 2.81)  # where base episode 2 stood before the local plan
+
+
+def rack3_echoes(step: float = 0.03) -> FloatArray:
+    """Echoes (world frame, every ``step``) of rack-3's outline and storage's north wall: the
+    scene of warehouse-8 base episode 2 (also tests/test_local_plan.py)."""
+    x0, y0, x1, y1 = RACK3
+    xs, ys = np.arange(x0, x1 + 1e-9, step), np.arange(y0, y1 + 1e-9, step)
+    wall = np.arange(8.0, 24.0, step)
+    return np.concatenate([
+        np.column_stack((xs, np.full_like(xs, y0))), np.column_stack((xs, np.full_like(xs, y1))),
+        np.column_stack((np.full_like(ys, x0), ys)), np.column_stack((np.full_like(ys, x1), ys)),
+        np.column_stack((wall, np.full_like(wall, NORTH_WALL_Y))),
+    ])
+
+
 def _detour_plan_ms(runs: int) -> list[float]:
-    """The local plan's worst case: the straight line is not clear and the wavefront runs. The scene
-    is warehouse-8's storage as base episode 2 met it (tests/test_local_plan.py): rack-3's end
-    0.3 m to the left, the north wall 1.6 m to the right, the archive doorway's approach point 3 m
-    beyond the rack's corner; echoes every 3 cm within 4 m, as the scanner gives them."""
+    """The local plan's worst case: the straight line is not clear and the wavefront runs, from
+    where episode 2 stood (rack-3's end 0.3 m to the left) to the archive doorway's approach point
+    3 m beyond the rack's corner; echoes within 4 m, as the scanner gives them."""
     import math
     import time
 
     from app.local_plan import carrot
-    from app.mission import PLAN_RADIUS_M
 
-    rx, ry, yaw = 14.57, 13.32, 2.81
-    edge = np.arange(9.0, 14.0, 0.03)
-    side = np.arange(12.15, 13.05, 0.03)
-    wall = np.arange(8.0, 24.0, 0.03)
-    world = np.concatenate((
-        np.column_stack((edge, np.full_like(edge, 13.05))),
-        np.column_stack((edge, np.full_like(edge, 12.15))),
-        np.column_stack((np.full_like(side, 14.0), side)),
-        np.column_stack((wall, np.full_like(wall, 14.9))),
-    ))
+    rx, ry, yaw = EPISODE2_STAND
+    world = rack3_echoes()
     c, s = math.cos(yaw), math.sin(yaw)
     dx, dy = world[:, 0] - rx, world[:, 1] - ry
     pts = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
     pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < 4.0]
-    gx, gy = 11.73 - rx, 13.9 - ry
+    gx, gy = ARCHIVE_APPROACH[0] - rx, ARCHIVE_APPROACH[1] - ry
     goal = (c * gx + s * gy, -s * gx + c * gy)
     out = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        carrot(pts, goal, radius_m=PLAN_RADIUS_M)
+        carrot(pts, goal)
         out.append((time.perf_counter() - t0) * 1e3)
     return out
