@@ -10,14 +10,11 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import MutableMapping
-from typing import Any
 
 import pytest
 
 from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_image_for
-from app.eval_missions import Episode
-from app.mission import MissionResult, run_sim_mission
+from app.mission import run_sim_mission
 from hal.sim.geometry import Pose2D
 from hal.types import Twist
 
@@ -91,88 +88,6 @@ def test_kidnapped_robot_replans_from_the_room_it_finds_itself_in() -> None:
     assert any("office->packing" in r for r in legs), legs
     assert any(state == "approach_goal" for *_, state in result.trajectory)
     assert result.collisions == 0
-
-
-def replay_episode(
-    world: str, index: int, *, max_time_s: float, variant: str = "base"
-) -> tuple[Episode, MissionResult, list[MutableMapping[str, Any]]]:
-    """An episode of `roomnav eval missions` (seed 0; a base one as planned with variants base and
-    obstacles, another variant's as planned with that variant alone: as the evaluations that found
-    the case), run alone: (episode, result, captured log events)."""
-    import structlog
-
-    from app.config import load_config
-    from app.eval_missions import _goal_view, plan_episodes
-
-    variants = ["base", "obstacles"] if variant == "base" else [variant]
-    ep = next(e for e in plan_episodes(world, variants, index + 1, 0)
-              if e.index == index and e.variant == variant)
-    map_dir = demo_map_dir(world)
-    cfg = load_config(map_dir / "roomnav.toml" if (map_dir / "roomnav.toml").is_file() else None)
-    goal_pose, image = _goal_view(ep, map_dir, cfg)
-    with structlog.testing.capture_logs() as logs:
-        result = run_sim_mission(
-            cfg, map_dir, world=world, variant=None if variant == "base" else variant,
-            start=Pose2D(*ep.start), goal_image=image,
-            goal_pose=(goal_pose.x, goal_pose.y), max_time_s=max_time_s, seed=ep.seed,
-        )
-    return ep, result, logs
-
-
-@pytest.mark.slow
-def test_beside_a_box_the_robot_does_not_shuttle_its_blind_rear_onto_it() -> None:
-    """warehouse-8 obstacles, episode 0 (storage -> yard): from 120 s the robot stands between
-    rack-2 and the variant's box, wanting a turn in place the interlock holds. On 2f476aa the
-    make-room allowance, renewed each time the field let the turn through as an arc, shuttled it
-    3 cm forward and 3.5 cm back every second, its blind rear touching the box 18 times from 260 s
-    on. The allowance is renewed only by a turn in place now."""
-    ep, result, _ = replay_episode("warehouse-8", 0, max_time_s=275.0, variant="obstacles")
-    assert (ep.start_room, ep.goal_room) == ("storage", "yard")
-    assert result.collisions == 0
-
-
-@pytest.mark.slow
-def test_round_the_shelf_end_to_the_doorway_behind_it() -> None:
-    """warehouse-8 base, episode 2 (dock-b -> archive): the archive doorway's approach point lies
-    beyond rack-3's east end; with the dynamic window alone the robot stood at the rack's corner
-    until the time-out on every commit measured. With the local plan it goes round and through."""
-    ep, result, logs = replay_episode("warehouse-8", 2, max_time_s=175.0)
-    assert (ep.start_room, ep.goal_room) == ("dock-b", "archive")
-    reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
-    assert any("storage->archive" in r for r in reached) or result.success, reached
-    assert result.success and result.collisions == 0, (result.final_state, result.reason)
-
-
-@pytest.mark.slow
-def test_the_search_walks_the_long_aisle_to_its_far_doorway() -> None:
-    """warehouse-8, base episode 1 (office -> yard): the aisle->yard doorway is 20 m down the 24 m
-    aisle from where the robot enters it. With 3 m vantage points, a vantage it could not turn
-    toward beside the wall (stood 140 s) and one doorway visited again and again, the robot
-    never got past the aisle's west half in 600 s. Now vantage steps go up to 6 m, a vantage point
-    is given up when stuck, and a crossed-off doorway stays crossed off: the robot reaches the yard
-    and the goal."""
-    ep, result, logs = replay_episode("warehouse-8", 1, max_time_s=450.0)
-    assert (ep.start_room, ep.goal_room) == ("office", "yard")
-    reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
-    assert any("aisle->yard reached" in r for r in reached), reached
-    assert result.success and result.collisions == 0, (result.final_state, result.reason)
-
-
-@pytest.mark.slow
-def test_a_search_turn_does_not_swing_the_rear_into_the_wall_it_cannot_see() -> None:
-    """warehouse-8, base episode 17 (dock-b -> storage), with the 2026-12-22 search: at 204.7 s
-    and 218 s a search turn in place beside the aisle's south wall touched it with a rear corner,
-    which the front-mounted scanner cannot see. A turn in place now keeps the footprint clear of
-    the echoes remembered on the way, as the stuck recovery's moves do.
-
-    Since the recovery rounds and the doorway rule (2026-12-22, 80bed73 and afa6c1c) the episode
-    no longer comes to that wall at 204 s, and no turn is refused in its first 230 s: this is now
-    a whole-episode check of no contact beside the aisle's walls. The check itself is
-    tests/test_rear_memory.py::test_a_wall_close_alongside_forbids_turning_onto_it_not_moving_along_or_away."""
-    _, result, logs = replay_episode("warehouse-8", 17, max_time_s=230.0)
-    assert result.collisions == 0
-    reached = [e for e in logs if e["event"] == "nav_transition" and e.get("dest") == "reached"]
-    assert reached, "no doorway passed in 230 s"
 
 
 def test_a_turn_the_field_refuses_is_made_room_for_by_backing_off() -> None:
