@@ -26,6 +26,7 @@ import numpy.typing as npt
 
 from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, Config, FootprintConfig
+from app.door_plan import DoorPath, DoorPlanConfig, Echoes, Passage, plan_through
 from app.goal import Goal
 from app.homing import GoalEstimate, GoalHoming, HomingConfig, relative_goal_pose
 from app.local_plan import RADIUS_M as PLAN_RADIUS_M
@@ -73,6 +74,8 @@ VANTAGE_STEP_M = 6.0  # ... each at most this far from the last (openings seen o
 VANTAGE_SLACK_S = 15.0  # ... and given up (look from where the robot stands) when not reached in this
 #                        long plus the way at half the seek speed (30 s gave up a 6 m one under way)
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
+DOOR_REPLAN_S = 2.0  # a door plan in use is renewed this often (the far side comes into view) ...
+DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
 PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
 BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its doorway is blocked (route
 #                    around it); counted over the mission, not the leg: in warehouse-4's obstacle
@@ -146,6 +149,9 @@ class ControlLoop:
         self._exit: ExitCommand | None = None
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
         self._passing_since = 0.0
+        # (opening id, its path or None where none was found, when planned): the door plan
+        self._door: tuple[int, DoorPath | None, float] | None = None
+        self.door_cfg = DoorPlanConfig()
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
         self._vantage_deadline = 0.0
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
@@ -192,6 +198,8 @@ class ControlLoop:
         # the local plan's last carrot: (when, the point it led to, the carrot), odometry frame
         self._plan: tuple[float, tuple[float, float], tuple[float, float]] | None = None
         self._plan_ms = 0.0  # what renewing it took this tick
+        self._door_ms = 0.0  # what the last door plan took
+        self._axis_seen: tuple[int, float] | None = None  # (opening, when) its axis was last found clear
         self._goal_est: GoalEstimate | None = None  # homing's fused estimate, this tick
         # While a drive reports a fault, a CiA-402 fault reset every this many seconds (None: the
         # service's re-activation recovers instead); the interlock re-enables once it is clear.
@@ -456,6 +464,14 @@ class ControlLoop:
             self.tracker.reset()  # its "reached" came from the score dips at this doorway
             paper_reached = False
         reached_by = ""
+        if self._door_planned() and not self._passed:
+            # Threading a half-blocked doorway by its door plan, the robot stands a while a metre
+            # short of it facing the next room, and RoomNet reads that room long before the robot is
+            # in it (warehouse-4 obstacles episode 11 went on to its goal leg 0.7 m short of the
+            # dock-storage doorway); just past it, the paper's rule fires with the jambs still inside
+            # the turning radius, and the next leg's look round was refused for a minute (episode
+            # 4). The plan ends past the doorway where the robot may turn: through is when it is there.
+            arrived = paper_reached = False
         if arrived:
             reached_by = "RoomNet in the next room"  # steadily, while passing a doorway
         elif self._passing is not None:
@@ -655,13 +671,15 @@ class ControlLoop:
         # Entering a doorway lined up on its axis, the dynamic window would rather stand (every
         # rollout passes the jambs closer than clearance_good_m); the field guard and the interlock
         # still stand between the command and the wheels.
+        # A door plan's path keeps clear of every echo by itself: the window would only pull it off.
+        door_planned = self._door_planned()
         in_doorway = self._passing is not None and self._passing.entering
-        if desired.linear > 0 and not in_doorway:
+        if desired.linear > 0 and not in_doorway and not door_planned:
             result = avoid(scan, desired, self._twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
             twist, self._open_heading = result.twist, result.heading_rad
         # On a doorway's axis an echo on the field's edge just past a jamb can refuse every straight
         # twist: there the guard turns it a little aside instead (nudge_through).
-        guard = nudge_through if in_doorway else field_guard
+        guard = nudge_through if in_doorway and not door_planned else field_guard
         guarded = guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
         twist = self._make_room(twist, guarded)
         if not self._turn_in_place:
@@ -746,8 +764,14 @@ class ControlLoop:
         if self._vantage is not None:
             return drive_to(pose, *self._planned(pose, *self._vantage), self.exit_search.cfg)
         if self._passing is not None:
-            twist, self._passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
-            return twist
+            twist, passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
+            planned = self._door_twist(pose) if not passed or self._door_planned() else None
+            if self._door and self._door_planned() and self._door[1] is not None:
+                # through at the door plan's end: past the doorway, where the robot may turn
+                self._passed = self._door[1].done()
+                return Twist() if self._passed or planned is None else planned
+            self._passed = passed
+            return twist if planned is None else planned
         if self._target_kind == "goal":
             # in sight, no pose estimate yet (too few matches with depth): close in on the view slowly
             if match.m_s <= self.cfg.policy.m_s0 or not match.matched:
@@ -760,6 +784,68 @@ class ControlLoop:
             v = GOAL_APPROACH_M_S * max(0.0, math.cos(b))
             return Twist(v, steer(match, self.cfg.policy))
         return visual_twist(match, decision, self.cfg.policy)
+
+    def _door_planned(self) -> bool:
+        """The doorway being passed is passed by its door plan (``app.door_plan``)."""
+        return (self._passing is not None and self._door is not None
+                and self._door[0] == self._passing.opening.id and self._door[1] is not None)
+
+    def _door_twist(self, pose: OdomPose) -> Twist | None:
+        """Through the doorway by way of a door plan, where the straight pass along its axis is
+        blocked (a box or a cone on the axis, the approach point beside a box); None: DoorPass's
+        own twist. Once a doorway is planned for, its plan is followed, and renewed, to the end."""
+        assert self._passing is not None
+        o = self._passing.opening
+        if self._door is None or self._door[0] != o.id:
+            if self._passing.entering:
+                return None
+            seen = self._axis_seen
+            if seen is not None and seen[0] == o.id and self._now - seen[1] < PLAN_EVERY_S:
+                return None
+            if self._axis_clear(pose, o):
+                self._axis_seen = (o.id, self._now)
+                return None
+            self._door = (o.id, None, -math.inf)
+        _, path, at = self._door
+        if path is not None:
+            twist = path.twist(pose.x, pose.y, pose.yaw)
+            if twist is not None and self._now - at < DOOR_REPLAN_S:
+                return twist
+        elif self._now - at < DOOR_RETRY_S:
+            return None
+        path = self._plan_door(pose, o)
+        self._door = (o.id, path, self._now)
+        twist = path.twist(pose.x, pose.y, pose.yaw) if path is not None else None
+        return twist if twist is not None else Twist()
+
+    def _door_points(self, pose: OdomPose) -> FloatArray:
+        """The scan's echoes within 4 m and the remembered rear, odometry frame."""
+        pts = self.rear.points(pose)
+        scan = self.lidar.latest()
+        if scan is not None:
+            pts = np.concatenate((pts, scan_points(scan, self.cfg.safety.footprint, 4.0, thin=2)))
+        c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+        x, y = pts[:, 0], pts[:, 1]
+        return np.column_stack((pose.x + c * x - s * y, pose.y + s * x + c * y))
+
+    def _axis_clear(self, pose: OdomPose, o: Opening) -> bool:
+        """DoorPass's way is free: footprint and field clear at its approach point and at every
+        0.1 m on from there along the axis to the doorway, facing through."""
+        echoes = Echoes(self._door_points(pose), self.cfg.safety.footprint, self.cfg.policy.avoidance,
+                         self.door_cfg, turning_radius(self.cfg.safety))
+        yaw = math.atan2(o.ny, o.nx)
+        a = self.openings.cfg.approach_m
+        return all(echoes.free(o.x - d * o.nx, o.y - d * o.ny, yaw) for d in np.arange(a, 0.0, -0.1))
+
+    def _plan_door(self, pose: OdomPose, o: Opening) -> DoorPath | None:
+        door = Passage(o.x, o.y, o.nx, o.ny, o.width, self.exit_search.cfg.passed_m)
+        t0 = time.perf_counter()
+        fp, av = self.cfg.safety.footprint, self.cfg.policy.avoidance
+        poses = plan_through(self._door_points(pose), (pose.x, pose.y, pose.yaw), door, fp, av,
+                             turning_radius(self.cfg.safety), self.door_cfg)
+        self._door_ms = (time.perf_counter() - t0) * 1e3
+        log.info("door_plan", opening=o.id, poses=len(poses) if poses else 0, ms=round(self._door_ms, 1))
+        return DoorPath(poses, self.door_cfg) if poses else None
 
     def _planned(self, pose: OdomPose, x: float, y: float) -> tuple[float, float]:
         """Where to head for on the way to (x, y), odometry frame: the local plan's carrot round

@@ -13,11 +13,16 @@ The baseline is the control period: the ratio says how much of the 100 ms budget
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import numpy.typing as npt
 
 from app.bench import BenchRow, render
 from app.config import Config
+
+if TYPE_CHECKING:
+    from hal.sim.world import World
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -64,6 +69,10 @@ def main(cfg: Config, quick: bool = False) -> str:
     detour = _detour_plan_ms(20 if quick else 50)
     rows.append(BenchRow("local_plan (detour)", float(np.median(detour)), float(np.percentile(detour, 95)),
                          "ms", "a way round rack-3's end (warehouse-8 storage), planned from scratch"))
+    door = _door_plan_ms(3 if quick else 10)
+    rows.append(BenchRow("door_plan", float(np.median(door)), float(np.percentile(door, 95)), "ms",
+                         "through warehouse-4 obstacles' dock-storage doorway from beside its storage box, "
+                         "from scratch (a door being passed: every 2 s)"))
     ticks = sum(states.values())
     title = (
         f"roomnav bench control: {ticks} ticks of the demo mission ({sim_s:.0f} s simulated, lock-step; "
@@ -112,5 +121,55 @@ def _detour_plan_ms(runs: int) -> list[float]:
     for _ in range(runs):
         t0 = time.perf_counter()
         carrot(pts, goal)
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+STORAGE_BOX_STAND = (11.9, 2.75, 3.14159)  # warehouse-4 obstacles episode 11, beside obs-storage-1
+
+
+def scene_echoes(
+    world: World, near: tuple[float, float], radius: float = 5.0, step: float = 0.03
+) -> FloatArray:
+    """The outlines of everything in ``world`` within ``radius`` of ``near``, every ``step``: a
+    scanner's echoes with nothing hidden (also tests/test_door_plan.py)."""
+    import math
+
+    from hal.sim.geometry import Circle
+
+    out = []
+    for o in world.obstacles:
+        shape = o.shape
+        if isinstance(shape, Circle):
+            a = np.linspace(0.0, 2 * math.pi, max(8, int(2 * math.pi * shape.r / step)), endpoint=False)
+            out.append(np.column_stack((shape.cx + shape.r * np.cos(a), shape.cy + shape.r * np.sin(a))))
+            continue
+        cs = shape.corners()
+        for (x0, y0), (x1, y1) in zip(cs, cs[1:] + cs[:1], strict=True):
+            t = np.linspace(0.0, 1.0, max(2, int(math.hypot(x1 - x0, y1 - y0) / step)))
+            out.append(np.column_stack((x0 + (x1 - x0) * t, y0 + (y1 - y0) * t)))
+    pts = np.concatenate(out)
+    keep: FloatArray = pts[np.hypot(pts[:, 0] - near[0], pts[:, 1] - near[1]) < radius]
+    return keep
+
+
+def _door_plan_ms(runs: int) -> list[float]:
+    """A door plan from scratch: from where warehouse-4 obstacles episode 11 stood beside the
+    storage box, west through the 0.95 m left of the dock-storage doorway."""
+    import time
+
+    from app.config import AvoidanceConfig, FootprintConfig, SafetyConfig
+    from app.door_plan import Passage, plan_through
+    from app.safety import turning_radius
+    from hal.sim.world import load_world
+
+    world = load_world("warehouse-4").with_variant("obstacles")
+    pts = scene_echoes(world, STORAGE_BOX_STAND[:2])
+    door = Passage(9.0, 3.275, -1.0, 0.0, 0.95, 1.0)
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        plan_through(pts, STORAGE_BOX_STAND, door, FootprintConfig(), AvoidanceConfig(),
+                     turning_radius(SafetyConfig()))
         out.append((time.perf_counter() - t0) * 1e3)
     return out
