@@ -198,7 +198,6 @@ class ControlLoop:
         # the local plan's last carrot: (when, the point it led to, the carrot), odometry frame
         self._plan: tuple[float, tuple[float, float], tuple[float, float]] | None = None
         self._plan_ms = 0.0  # what renewing it took this tick
-        self._door_ms = 0.0  # what the last door plan took
         self._axis_seen: tuple[int, float] | None = None  # (opening, when) its axis was last found clear
         self._goal_est: GoalEstimate | None = None  # homing's fused estimate, this tick
         # While a drive reports a fault, a CiA-402 fault reset every this many seconds (None: the
@@ -843,8 +842,8 @@ class ControlLoop:
         fp, av = self.cfg.safety.footprint, self.cfg.policy.avoidance
         poses = plan_through(self._door_points(pose), (pose.x, pose.y, pose.yaw), door, fp, av,
                              turning_radius(self.cfg.safety), self.door_cfg)
-        self._door_ms = (time.perf_counter() - t0) * 1e3
-        log.info("door_plan", opening=o.id, poses=len(poses) if poses else 0, ms=round(self._door_ms, 1))
+        ms = (time.perf_counter() - t0) * 1e3
+        log.info("door_plan", opening=o.id, poses=len(poses) if poses else 0, ms=round(ms, 1))
         return DoorPath(poses, self.door_cfg) if poses else None
 
     def _planned(self, pose: OdomPose, x: float, y: float) -> tuple[float, float]:

@@ -29,3 +29,4 @@ def test_round_the_shelf_end_to_the_doorway_behind_it() -> None:
     reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
     assert any("storage->archive" in r for r in reached) or result.success, reached
     assert result.success and result.collisions == 0, (result.final_state, result.reason)
+
