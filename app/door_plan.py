@@ -19,9 +19,10 @@ The path is the least (length + turning) one; ``DoorPath`` follows it (pure purs
 pace, turns in place where the path has them) and says when the robot has left it, to plan again.
 
 On a scene's exact outlines it is also the scene authors' check that every doorway can be driven
-through (tests/test_passage.py). The plan on the robot sees only what the scanner saw: a doorway's far side is half hidden from before it,
-which is why the loop plans again as it goes. Planning costs milliseconds in open floor and up to
-``max_expansions`` expansions where the way is tight (``roomnav bench control``'s ``door_plan``).
+through (tests/test_passage.py). On the robot it sees only what the scanner saw: a doorway's far
+side is half hidden from before it, which is why the loop plans again as it goes. Planning costs
+milliseconds in open floor and up to ``max_expansions`` expansions where the way is tight
+(``roomnav bench control``'s ``door_plan``).
 """
 
 from __future__ import annotations
