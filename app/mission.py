@@ -83,6 +83,9 @@ BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its d
 GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close, then turn to its yaw
 GOAL_POS_TOL_M = 0.2  # goal reached: a fresh estimate from the goal view puts it this close ...
 GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
+GOAL_TURN_DRIFT_M = 0.15  # turning to the goal's heading, the robot may drift this much further off
+GOAL_TURN_STALL_S = 3.0  # a turn to the goal's heading that gains under 0.1 rad in this long ...
+#                          is made the other way round instead
 GOAL_FRESH_S = 1.0  # ... made within this long
 GOAL_M_S_AT = 0.25  # ... and the view scores at least this against the goal picture (~0.5 at it)
 GOAL_APPROACH_M_S = 0.2  # goal in sight, no pose estimate yet: close in at this speed
@@ -183,6 +186,7 @@ class ControlLoop:
         self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
         self._goal_backed = 0.0  # m backed off toward the goal view (seen too large) for this target
         self._at_goal_est: float | None = None  # when the robot arrived at homing's goal estimate
+        self._goal_turn: tuple[float, float, float] | None = None  # (since, yaw then, direction)
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -356,6 +360,7 @@ class ControlLoop:
         self.homing.drop()
         self._goal_est = None
         self._at_goal_est = None
+        self._goal_turn = None
 
     def _observe_openings(self, pose: OdomPose) -> None:
         scan = self.lidar.latest()
@@ -741,10 +746,15 @@ class ControlLoop:
             away = math.hypot(goal.x - pose.x, goal.y - pose.y)
             if self._at_goal_est is not None and away > GOAL_REFUTE_AWAY_M:
                 self._at_goal_est = None  # (refinements of the held estimate move it 0.1-0.2 m)
-            if away > GOAL_ARRIVE_M:
+            # (once turning there, a few centimetres of drift in the turn are no reason to drive
+            # back: 0.1 m from a goal behind it, that drive is a turn too, and the two took turns)
+            turning = self._goal_turn is not None and away <= GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M
+            if away > GOAL_ARRIVE_M and not turning:
+                self._goal_turn = None
                 return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
             if abs(wrap(goal.yaw - pose.yaw)) > GOAL_YAW_TOL_RAD:
-                return turn_to(pose, goal.yaw, self.exit_search.cfg)
+                return self._turn_to_goal_yaw(pose, goal.yaw)
+            self._goal_turn = None
             if self._at_goal_est is None:
                 self._at_goal_est = self._now
             stale = self.homing.latest(self._now, GOAL_STALE_S) is None
@@ -845,6 +855,27 @@ class ControlLoop:
         ms = (time.perf_counter() - t0) * 1e3
         log.info("door_plan", opening=o.id, poses=len(poses) if poses else 0, ms=round(ms, 1))
         return DoorPath(poses, self.door_cfg) if poses else None
+
+    def _turn_to_goal_yaw(self, pose: OdomPose, yaw: float) -> Twist:
+        """Turn in place to the goal's heading, the short way; the long way where the short one
+        stalls. At the goal of warehouse-4 obstacles episode 13, 0.1 m from it, a box stood within
+        the field's sweep on the short way's side: the field guard let through only slivers of that
+        150-degree turn, backing off to make room for it came back, and the robot stood there for
+        120 s 0.13 m from its goal."""
+        err = wrap(yaw - pose.yaw)
+        t = self._goal_turn
+        if t is None:
+            t = self._goal_turn = (self._now, pose.yaw, 1.0 if err >= 0.0 else -1.0)
+        elif self._now - t[0] >= GOAL_TURN_STALL_S:
+            turned = abs(wrap(pose.yaw - t[1]))
+            sign = -t[2] if turned < 0.1 else t[2]
+            if sign != t[2]:
+                log.info("goal_turn_reversed", left_rad=round(err, 2), turned_rad=round(turned, 2))
+            t = self._goal_turn = (self._now, pose.yaw, sign)
+        cfg = self.exit_search.cfg
+        if t[2] * err >= 0.0:  # the short way (again, once the long way is past half round)
+            return turn_to(pose, yaw, cfg)
+        return Twist(0.0, t[2] * cfg.turn_rad_s)
 
     def _planned(self, pose: OdomPose, x: float, y: float) -> tuple[float, float]:
         """Where to head for on the way to (x, y), odometry frame: the local plan's carrot round
