@@ -40,7 +40,7 @@ from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear
 from app.safety import SafetyInterlock, SafetyState, turning_radius
-from app.seek import DoorPass, ExitCommand, ExitSearch, drive_to, opening_for_bearing, turn_to
+from app.seek import DoorPass, ExitCommand, ExitSearch, SeekConfig, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
 from hal.diffdrive import DiffDrive
 from hal.types import Camera, FloatArray, Frame, HalTimeout, Lidar, Scan, Twist
@@ -857,25 +857,12 @@ class ControlLoop:
         return DoorPath(poses, self.door_cfg) if poses else None
 
     def _turn_to_goal_yaw(self, pose: OdomPose, yaw: float) -> Twist:
-        """Turn in place to the goal's heading, the short way; the long way where the short one
-        stalls. At the goal of warehouse-4 obstacles episode 13, 0.1 m from it, a box stood within
-        the field's sweep on the short way's side: the field guard let through only slivers of that
-        150-degree turn, backing off to make room for it came back, and the robot stood there for
-        120 s 0.13 m from its goal."""
-        err = wrap(yaw - pose.yaw)
-        t = self._goal_turn
-        if t is None:
-            t = self._goal_turn = (self._now, pose.yaw, 1.0 if err >= 0.0 else -1.0)
-        elif self._now - t[0] >= GOAL_TURN_STALL_S:
-            turned = abs(wrap(pose.yaw - t[1]))
-            sign = -t[2] if turned < 0.1 else t[2]
-            if sign != t[2]:
-                log.info("goal_turn_reversed", left_rad=round(err, 2), turned_rad=round(turned, 2))
-            t = self._goal_turn = (self._now, pose.yaw, sign)
-        cfg = self.exit_search.cfg
-        if t[2] * err >= 0.0:  # the short way (again, once the long way is past half round)
-            return turn_to(pose, yaw, cfg)
-        return Twist(0.0, t[2] * cfg.turn_rad_s)
+        """Turn in place to the goal's heading (see goal_turn)."""
+        twist, turn = goal_turn(self._now, pose, yaw, self._goal_turn, self.exit_search.cfg)
+        if self._goal_turn is not None and turn[2] != self._goal_turn[2]:
+            log.info("goal_turn_reversed", left_rad=round(wrap(yaw - pose.yaw), 2))
+        self._goal_turn = turn
+        return twist
 
     def _planned(self, pose: OdomPose, x: float, y: float) -> tuple[float, float]:
         """Where to head for on the way to (x, y), odometry frame: the local plan's carrot round
@@ -1025,6 +1012,24 @@ def arc_for_turn(
     if abs(twist.angular) > w_max:
         twist = Twist(twist.linear, math.copysign(w_max, twist.angular))
     return twist
+
+
+def goal_turn(
+    now: float, pose: OdomPose, yaw: float, turn: tuple[float, float, float] | None, cfg: SeekConfig
+) -> tuple[Twist, tuple[float, float, float]]:
+    """The twist turning in place to heading ``yaw``, and the turn's state (since, yaw then,
+    direction): the short way, and the long way round where the short one stalls (under 0.1 rad
+    gained in GOAL_TURN_STALL_S). At the goal of warehouse-4 obstacles episode 13 a box stood
+    within the protective field's sweep on the short way's side of a 150-degree turn."""
+    err = wrap(yaw - pose.yaw)
+    if turn is None:
+        turn = (now, pose.yaw, 1.0 if err >= 0.0 else -1.0)
+    elif now - turn[0] >= GOAL_TURN_STALL_S:
+        stalled = abs(wrap(pose.yaw - turn[1])) < 0.1
+        turn = (now, pose.yaw, -turn[2] if stalled else turn[2])
+    if turn[2] * err >= 0.0:  # the short way (again, once the long way is past half round)
+        return turn_to(pose, yaw, cfg), turn
+    return Twist(0.0, turn[2] * cfg.turn_rad_s), turn
 
 
 def goal_back_off(

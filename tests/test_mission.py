@@ -14,7 +14,9 @@ import re
 import pytest
 
 from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_image_for
-from app.mission import run_sim_mission
+from app.mission import GOAL_TURN_STALL_S, goal_turn, run_sim_mission
+from app.odometry import OdomPose
+from app.seek import SeekConfig
 from hal.sim.geometry import Pose2D
 from hal.types import Twist
 
@@ -153,3 +155,25 @@ def test_a_goal_view_seen_too_large_is_backed_away_from_then_closed_in_on() -> N
         cycles += 1
     assert abs(cycles - GOAL_BACK_M / step) <= 1 and backed >= GOAL_BACK_M  # (float sums)
     assert goal_back_off(0.0, step, back, lambda: False) == (None, 0.0)  # nothing blind into the rear
+
+
+def test_a_turn_to_the_goal_heading_that_stalls_is_made_the_long_way_round() -> None:
+    """150 degrees to turn, the short way clockwise: held there (a box in the field's sweep), the
+    turn goes anticlockwise after GOAL_TURN_STALL_S, at full rate, and back to the short-way rule
+    once past half round; a turn that makes progress is not reversed."""
+    cfg = SeekConfig()
+    goal_yaw = math.radians(-150.0)
+    twist, turn = goal_turn(0.0, OdomPose(0.0, 0.0, 0.0), goal_yaw, None, cfg)
+    assert twist.linear == 0.0 and twist.angular < 0.0
+    t = 0.0
+    while t < GOAL_TURN_STALL_S + 0.05:  # held: the heading does not change
+        t += 0.1
+        twist, turn = goal_turn(t, OdomPose(0.0, 0.0, 0.0), goal_yaw, turn, cfg)
+    assert twist.angular == cfg.turn_rad_s
+    # anticlockwise past half round (the heading +170 deg is 40 deg short of -150): the short way
+    twist, turn = goal_turn(t + 0.1, OdomPose(0.0, 0.0, math.radians(170.0)), goal_yaw, turn, cfg)
+    assert 0.0 < twist.angular <= cfg.turn_rad_s
+    # turning on as asked: kept
+    _, turn = goal_turn(0.0, OdomPose(0.0, 0.0, 0.0), goal_yaw, None, cfg)
+    _, kept = goal_turn(GOAL_TURN_STALL_S, OdomPose(0.0, 0.0, -0.5), goal_yaw, turn, cfg)
+    assert kept[2] == turn[2] == -1.0
