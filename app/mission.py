@@ -775,9 +775,10 @@ class ControlLoop:
         if self._passing is not None:
             twist, passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
             planned = self._door_twist(pose) if not passed or self._door_planned() else None
-            if self._door and self._door_planned() and self._door[1] is not None:
+            path = self._door[1] if self._door is not None and self._door_planned() else None
+            if path is not None:
                 # through at the door plan's end: past the doorway, where the robot may turn
-                self._passed = self._door[1].done()
+                self._passed = path.done()
                 return Twist() if self._passed or planned is None else planned
             self._passed = passed
             return twist if planned is None else planned
@@ -820,6 +821,8 @@ class ControlLoop:
             twist = path.twist(pose.x, pose.y, pose.yaw)
             if twist is not None and self._now - at < DOOR_REPLAN_S:
                 return twist
+            if self._now - at < DOOR_RETRY_S / 4:
+                return Twist()  # off a path just planned: stand a moment, not plan every tick
         elif self._now - at < DOOR_RETRY_S:
             return None
         path = self._plan_door(pose, o)
@@ -1019,8 +1022,10 @@ def goal_turn(
 ) -> tuple[Twist, tuple[float, float, float]]:
     """The twist turning in place to heading ``yaw``, and the turn's state (since, yaw then,
     direction): the short way, and the long way round where the short one stalls (under 0.1 rad
-    gained in GOAL_TURN_STALL_S). At the goal of warehouse-4 obstacles episode 13 a box stood
-    within the protective field's sweep on the short way's side of a 150-degree turn."""
+    gained in GOAL_TURN_STALL_S: a box within the protective field's sweep on that side, the field
+    guard letting only slivers of the turn through). (What held warehouse-4 obstacles episode 13
+    0.13 m from its goal for 120 s was the drive back to the estimate taking turns with this turn:
+    GOAL_TURN_DRIFT_M; the long way round is the fallback, not seen firing in its replay.)"""
     err = wrap(yaw - pose.yaw)
     if turn is None:
         turn = (now, pose.yaw, 1.0 if err >= 0.0 else -1.0)
