@@ -124,16 +124,11 @@ class Echoes:
             return self.pts[:0]
         return self.pts[np.hypot(self.pts[:, 0] - x, self.pts[:, 1] - y) < within]
 
-    def free(self, x: float, y: float, yaw: float, pts: FloatArray | None = None) -> bool:
-        pts = self.pts if pts is None else pts
-        if not len(pts) or self.clearance(x, y) > self.reach:
+    def free(self, x: float, y: float, yaw: float) -> bool:
+        """Footprint and field at (x, y, yaw) clear of every echo."""
+        if self.clearance(x, y) > self.reach:
             return True
-        dx, dy = pts[:, 0] - x, pts[:, 1] - y
-        c, s = math.cos(yaw), math.sin(yaw)
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        body = (u >= -self.back) & (u <= self.front) & (np.abs(v) <= self.half)
-        field = (u >= self.f0) & (u <= self.f1) & (np.abs(v) <= self.fhalf)
-        return not bool((body | field).any())
+        return bool(self.free_many(np.array([[x, y, yaw]]), self.pts)[0])
 
     def free_many(self, poses: FloatArray, pts: FloatArray) -> npt.NDArray[np.bool_]:
         """``free`` for each row (x, y, yaw) of ``poses``, against ``pts``."""

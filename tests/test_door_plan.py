@@ -52,6 +52,7 @@ def test_no_way_through_a_doorway_a_box_fills(obstacles: World) -> None:
     assert v.add_boxes[1].name == "obs-door-ds"
     boxes = (*v.add_boxes[:1], box, *v.add_boxes[2:])
     filled = apply_variant(base, dataclasses.replace(v, add_boxes=boxes), "t")
+    assert "dock-storage" in filled.blocked_doors()  # no way even for the footprint: None is right
     start = (11.0, 2.5, math.pi)
     small = dataclasses.replace(DoorPlanConfig(), max_expansions=1500)
     assert plan_through(scene_echoes(filled, start[:2]), start, WEST, FP, AV, TURN, small) is None
