@@ -757,12 +757,13 @@ class ControlLoop:
             self._goal_turn = None
             if self._at_goal_est is None:
                 self._at_goal_est = self._now
-            stale = self.homing.latest(self._now, GOAL_STALE_S) is None
-            if stale or self._now - self._at_goal_est >= GOAL_REFUTE_S:
+            last = self.homing.latest(self._now, math.inf)
+            verdict = goal_estimate_verdict(self._now, self._at_goal_est, None if last is None else last.t)
+            if verdict is not None:
                 # At the estimate, facing its way, and the goal view does not confirm it (no new
                 # estimate at all, or none the stop rule takes): the estimate was wrong. Forget it,
                 # and the place with it (a repeated texture gives the same wrong solve again).
-                log.info("goal_estimate_refuted", x=round(goal.x, 2), y=round(goal.y, 2), stale=stale)
+                log.info("goal_estimate_refuted", x=round(goal.x, 2), y=round(goal.y, 2), why=verdict)
                 self.homing.refute(goal.x, goal.y)
                 self._drop_goal_estimate()
             return Twist()
@@ -1039,6 +1040,24 @@ def goal_turn(
     if turn[2] * err >= 0.0:  # the short way (again, once the long way is past half round)
         return turn_to(pose, yaw, cfg), turn
     return Twist(0.0, turn[2] * cfg.turn_rad_s), turn
+
+
+def goal_estimate_verdict(now: float, arrived: float, last_estimate_t: float | None) -> str | None:
+    """At homing's goal estimate, facing its way since ``arrived``: "stale" when no estimate has
+    come for GOAL_STALE_S, counted from the later of arriving and the last estimate; "unconfirmed"
+    after GOAL_REFUTE_S there without the stop rule taking it; else None (wait).
+
+    The staleness counts from the arrival too because the turn to the goal's heading looks away
+    from the goal view: the last estimate is from before the turn. Counted from that estimate
+    alone, a 120-degree turn at 0.6 rad/s ended stale, and the right estimate, 0.2 m from the
+    goal, was refuted and its place with it (warehouse-4 base episode 0 then wandered the packing
+    room to its time-out, 1.5 m from the goal)."""
+    since = arrived if last_estimate_t is None else max(arrived, last_estimate_t)
+    if now - since >= GOAL_STALE_S:
+        return "stale"
+    if now - arrived >= GOAL_REFUTE_S:
+        return "unconfirmed"
+    return None
 
 
 def goal_back_off(

@@ -14,7 +14,14 @@ import re
 import pytest
 
 from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_image_for
-from app.mission import GOAL_TURN_STALL_S, goal_turn, run_sim_mission
+from app.mission import (
+    GOAL_REFUTE_S,
+    GOAL_STALE_S,
+    GOAL_TURN_STALL_S,
+    goal_estimate_verdict,
+    goal_turn,
+    run_sim_mission,
+)
 from app.odometry import OdomPose
 from app.seek import SeekConfig
 from hal.sim.geometry import Pose2D
@@ -177,3 +184,22 @@ def test_a_turn_to_the_goal_heading_that_stalls_is_made_the_long_way_round() -> 
     _, turn = goal_turn(0.0, OdomPose(0.0, 0.0, 0.0), goal_yaw, None, cfg)
     _, kept = goal_turn(GOAL_TURN_STALL_S, OdomPose(0.0, 0.0, -0.5), goal_yaw, turn, cfg)
     assert kept[2] == turn[2] == -1.0
+
+
+def test_a_goal_estimate_is_stale_only_counted_from_the_arrival_at_it_too() -> None:
+    """The turn to the goal's heading looks away from the goal view: an estimate from before the
+    turn does not make the estimate stale the moment the turn ends; GOAL_STALE_S after arriving
+    with no new one does, and GOAL_REFUTE_S there with estimates coming does too."""
+    arrived = 10.0
+    last = arrived - 4.5  # the last estimate came before the turn there
+    assert goal_estimate_verdict(arrived, arrived, last) is None
+    assert goal_estimate_verdict(arrived + GOAL_STALE_S - 0.1, arrived, last) is None
+    assert goal_estimate_verdict(arrived + GOAL_STALE_S, arrived, last) == "stale"
+    assert goal_estimate_verdict(arrived + GOAL_STALE_S, arrived, None) == "stale"
+    # estimates keep coming, none the stop rule takes: unconfirmed after GOAL_REFUTE_S
+    t = arrived
+    while t < arrived + GOAL_REFUTE_S - 0.05:
+        assert goal_estimate_verdict(t, arrived, t - 0.5) is None
+        t += 0.5
+    end = arrived + GOAL_REFUTE_S
+    assert goal_estimate_verdict(end, arrived, end - 0.5) == "unconfirmed"
