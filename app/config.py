@@ -165,6 +165,8 @@ class NavigatorConfig:
     fault_timeout_s: float = 30.0  # a fault not cleared (for the hold time) this long -> stopped, giving up
     history: int = 256  # transitions kept for the service status and plots
     goal_m_s_min: float = 0.1  # a goal image is confirmed in a room when its best m_s there reaches this
+    # Matching's word against RoomNet's: the goal room's own view in sight is strong evidence.
+    goal_sight_s: float = 10.0  # goal view at goal_m_s_min this recently: other rooms need room_change_cycles
 
 
 @dataclass(frozen=True, slots=True)
@@ -319,6 +321,7 @@ POSITIVE: frozenset[str] = frozenset(
         "navigator.fault_timeout_s",
         "navigator.history",
         "navigator.goal_m_s_min",
+        "navigator.goal_sight_s",
         "service.control_period_s",
         "service.ready_timeout_s",
         "service.stall_s",

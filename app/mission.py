@@ -89,7 +89,10 @@ GOAL_TURN_STALL_S = 3.0  # a turn to the goal's heading that gains under 0.1 rad
 GOAL_FRESH_S = 1.0  # ... made within this long
 GOAL_M_S_AT = 0.25  # ... and the view scores at least this against the goal picture (~0.5 at it)
 GOAL_APPROACH_M_S = 0.2  # goal in sight, no pose estimate yet: close in at this speed
-GOAL_BACK_M = 1.5  # ... or, seen larger than in the goal picture, back off at most this far
+# ... or, seen larger than in the goal picture, back off at most this far (1.5 m until 2026-12-24:
+# warehouse-4 base episode 19 backed 1.1 m of the 2 m it stood ahead of its goal, then closed in on
+# the view again into the doorway behind it; at 3 m it backed on until homing had an estimate)
+GOAL_BACK_M = 3.0
 GOAL_STALE_S = 4.0  # at the estimate with no new estimate for this long: the estimate is refuted
 GOAL_REFUTE_S = 8.0  # ... or there, facing its way, this long without the stop rule taking it
 GOAL_REFUTE_AWAY_M = 0.3  # ... "there": within this of the estimate since arriving

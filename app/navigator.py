@@ -395,6 +395,7 @@ class Navigator:
         self._run_p = 0.0
         self._run_t0 = -math.inf  # when the current run began
         self._doorway_t = -math.inf  # when the scanner last saw one around the robot
+        self._goal_seen_t = -math.inf  # when the goal view last scored goal_m_s_min (approach_goal)
         self._entered = False  # the robot's room was entered through a transit reached (not classify)
         self._entry_confirmed = False  # ... and RoomNet has since named it entry_confirm_cycles in a row
         self._yaw: float | None = None
@@ -468,6 +469,9 @@ class Navigator:
             self._run_room, self._run_len, self._run_t0 = room, 1, self._now
         if obs.doorway:
             self._doorway_t = self._now
+        report = self._report()
+        if self.state == "approach_goal" and report is not None and report.m_s >= self.cfg.goal_m_s_min:
+            self._goal_seen_t = self._now
         if self._entered and room is not None and room == self._room:
             self._entry_confirmed |= self._run_len >= self.cfg.entry_confirm_cycles
         if est is not None and room is not None:
@@ -700,6 +704,14 @@ class Navigator:
             return False
         if left and self._run_len < self.cfg.left_room_cycles:
             return False  # after the grace, longer than a look back through the door: still in it
+        goal_seen = self.state == "approach_goal" and self._now - self._goal_seen_t <= self.cfg.goal_sight_s
+        if goal_seen and self._run_len < self.cfg.room_change_cycles:
+            # The goal room's own view scores goal_m_s_min against the goal picture: matching says the
+            # robot is in the goal room. Backing off a goal seen larger than in its picture, the robot
+            # stood in the doorway it came in by and RoomNet read the room behind (warehouse-4 base
+            # episode 19 replanned from packing with the office's goal view in sight, and never
+            # found the packing -> office doorway again).
+            return False
         through_door = self._doorway_t >= self._run_t0 - self.cfg.doorway_grace_s
         reported = self._obs.doorway is not None  # the control loop reports doorways
         gated = reported and self._entered and not left and not through_door

@@ -413,6 +413,29 @@ def test_kidnapped_into_a_room_off_the_plan_replans_from_that_room() -> None:
     assert sim.state == "goal_reached"
 
 
+def test_with_the_goal_view_in_sight_another_room_is_a_misread_until_a_long_run() -> None:
+    # warehouse-4 base episode 19: backing off the office's goal view into the packing doorway,
+    # RoomNet read packing, the robot replanned from there and never found the doorway again.
+    cfg = replace(CFG, goal_sight_s=2.0, room_change_cycles=60)
+    sim = Sim(cfg)
+    sim.to_approach()
+    sim.tick(estimate=estimate("office"), target=sim.report(m_s=0.3, identified=True))
+    for _ in range(cfg.room_change_cycles - 1):  # the goal view in sight all along: RoomNet misreads
+        sim.tick(estimate=estimate("dock"), target=sim.report(m_s=0.3, identified=True))
+    assert sim.state == "approach_goal" and not [r for r in sim.nav.history if r.dest == "replan"]
+    sim.tick(estimate=estimate("dock"), target=sim.report(m_s=0.3, identified=True))
+    assert [r for r in sim.nav.history if r.dest == "replan"]  # a run that long: believe RoomNet
+    # a view scoring under goal_m_s_min is no such word: replan_cycles once goal_sight_s has passed
+    sim = Sim(cfg)
+    sim.to_approach()
+    sim.tick(estimate=estimate("office"), target=sim.report(m_s=0.3, identified=True))
+    steps = 0
+    while not [r for r in sim.nav.history if r.dest == "replan"] and steps < cfg.room_change_cycles:
+        sim.tick(estimate=estimate("dock"), target=sim.report(m_s=cfg.goal_m_s_min / 2, identified=True))
+        steps += 1
+    assert cfg.goal_sight_s <= steps * DT + 1e-9 and steps < cfg.room_change_cycles
+
+
 def test_a_room_changes_through_a_doorway_else_only_a_long_run_replans() -> None:
     """With the scanner's doorway report (Observation.doorway): in a room entered through a
     transit, a run off the plan with no doorway passed since doorway_grace_s before it began is a
