@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
-from app.config import AvoidanceConfig, Config, FootprintConfig
+from app.config import AvoidanceConfig, Config, FootprintConfig, PolicyConfig
 from app.door_plan import DoorPath, DoorPlanConfig, Echoes, Passage, plan_through
 from app.goal import Goal
 from app.homing import GoalEstimate, GoalHoming, HomingConfig, relative_goal_pose
@@ -397,11 +397,17 @@ class ControlLoop:
         """Homing's stop rule: a fresh estimate from the goal view puts the goal under the robot, and
         the view itself looks like the goal picture (m_s: a repeated texture can fool a pose solve,
         not both)."""
-        fresh = self.homing.latest(now, GOAL_FRESH_S)
-        if fresh is None or match.m_s < GOAL_M_S_AT:
+        if match.m_s < GOAL_M_S_AT:
             return False
+        fresh = self.homing.latest(now, GOAL_FRESH_S)
         pose = self.odometry.pose
-        return fresh.range_m <= GOAL_POS_TOL_M and abs(wrap(fresh.yaw - pose.yaw)) <= GOAL_YAW_TOL_RAD
+        if fresh is not None:
+            return fresh.range_m <= GOAL_POS_TOL_M and abs(wrap(fresh.yaw - pose.yaw)) <= GOAL_YAW_TOL_RAD
+        held = self._goal_est
+        if held is None:
+            return False
+        away = math.hypot(held.x - pose.x, held.y - pose.y)
+        return view_confirms_held_goal(away, wrap(held.yaw - pose.yaw), match, self.cfg.policy)
 
     def _judge_target(
         self, target: Target, query: ImageFeatures, estimate: RoomEstimate | None, now: float
@@ -1043,6 +1049,27 @@ def goal_turn(
     if turn[2] * err >= 0.0:  # the short way (again, once the long way is past half round)
         return turn_to(pose, yaw, cfg), turn
     return Twist(0.0, turn[2] * cfg.turn_rad_s), turn
+
+
+def view_confirms_held_goal(
+    away_m: float, yaw_error: float, match: MatchResult, policy: PolicyConfig
+) -> bool:
+    """With no fresh estimate, the robot stands on the held goal estimate (``away_m`` from it by
+    odometry, facing its heading to ``yaw_error``) and the view agrees: it scores GOAL_M_S_AT (the
+    caller checks), the goal view is as large as in the picture (keypoint scale ratio within
+    goal_scale_tol of 1, either way) and ahead (goal_bearing_deg).
+
+    A goal picture looking far down a room gives its estimates from afar only: at the goal, few of
+    its matches have depth in range, no fresh estimate comes, and the held one was refuted as stale
+    where it was right (warehouse-4 base episode 0 stood 0.24 m and then 0.46 m from its goal). On
+    the w4 goal views rendered near and off their poses (+-8 deg), the view alone at m_s >= 0.25
+    takes 196 of 240 poses within 0.3 m and 5 of 240 at 0.6-1.5 m; here only where homing put the
+    goal, and the image-only rule (m_s >= policy.goal_m_s) takes 140 and 1."""
+    if away_m > GOAL_POS_TOL_M or abs(yaw_error) > GOAL_YAW_TOL_RAD:
+        return False
+    if not abs(match.scale_ratio - 1.0) <= policy.goal_scale_tol:  # NaN fails too
+        return False
+    return abs(bearing(match, policy)) <= math.radians(policy.goal_bearing_deg)  # NaN fails too
 
 
 def goal_estimate_verdict(now: float, arrived: float, last_estimate_t: float | None) -> str | None:

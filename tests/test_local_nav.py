@@ -15,7 +15,7 @@ from test_avoidance import ray_cast
 from app.avoidance import field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, FootprintConfig, NavigatorConfig
 from app.homing import GoalHoming, HomingConfig, relative_goal_pose
-from app.matching import FeatureMatcher
+from app.matching import FeatureMatcher, MatchResult
 from app.mission import arc_for_turn
 from app.odometry import OdomPose, WheelOdometry, wrap
 from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, in_passage, through
@@ -277,6 +277,33 @@ def test_goal_homing_finds_where_the_goal_picture_was_taken_from_depth() -> None
             x, y = OdomPose(q.x, q.y, q.yaw).to_odom(rel[0], rel[1])
             assert math.hypot(x - goal.x, y - goal.y) < 0.2
             assert abs(wrap(q.yaw + rel[2] - goal.yaw)) < math.radians(5)
+
+
+def test_the_view_confirms_a_held_goal_only_as_large_as_in_the_picture_and_ahead() -> None:
+    # warehouse-4 base episode 0: a goal picture looking far down a room gives no fresh estimate at
+    # the goal; the held one stands if the view itself agrees with where homing put the robot.
+    from app.config import PolicyConfig
+    from app.mission import GOAL_POS_TOL_M, view_confirms_held_goal
+    from hal.sim.geometry import Pose2D
+    from hal.sim.simulator import Simulator
+
+    goal = Pose2D(12.5, 9.5, math.pi / 2)  # packing, looking at the north wall
+    matcher, policy = FeatureMatcher(), PolicyConfig()
+
+    def view_at(sim: Simulator, p: Pose2D) -> MatchResult:
+        return matcher.match(matcher.describe(sim.render_at(p).color), g)
+
+    with Simulator("warehouse-4") as sim:
+        g = matcher.describe(sim.render_at(goal).color)
+        near = view_at(sim, Pose2D(12.55, 9.45, goal.yaw + 0.05))
+        behind = view_at(sim, Pose2D(12.5, 8.3, goal.yaw))  # 1.2 m back: the scene looks smaller
+        aside = view_at(sim, Pose2D(12.5, 9.5, goal.yaw + math.radians(25)))  # the view off to the right
+    assert near.m_s > 0.25 and view_confirms_held_goal(0.05, 0.05, near, policy)
+    assert not view_confirms_held_goal(GOAL_POS_TOL_M + 0.05, 0.0, near, policy)  # not on the estimate
+    assert not view_confirms_held_goal(0.05, math.radians(12), near, policy)  # not facing its way
+    assert behind.scale_ratio < 1.0 - policy.goal_scale_tol
+    assert not view_confirms_held_goal(0.0, 0.0, behind, policy)  # a wrong estimate 1.2 m short
+    assert not view_confirms_held_goal(0.0, 0.0, aside, policy)
 
 
 def test_fused_goal_estimate_ignores_outliers_and_needs_agreement() -> None:
