@@ -707,10 +707,11 @@ class Navigator:
         goal_seen = self.state == "approach_goal" and self._now - self._goal_seen_t <= self.cfg.goal_sight_s
         if goal_seen and self._run_len < self.cfg.room_change_cycles:
             # The goal room's own view scores goal_m_s_min against the goal picture: matching says the
-            # robot is in the goal room. Backing off a goal seen larger than in its picture, the robot
-            # stood in the doorway it came in by and RoomNet read the room behind (warehouse-4 base
-            # episode 19 replanned from packing with the office's goal view in sight, and never
-            # found the packing -> office doorway again).
+            # robot is in the goal room, whatever RoomNet reads from there (warehouse-4 base episode
+            # 19, closing in on a goal view seen too large, stood in the doorway it came in by,
+            # RoomNet read the room behind, and the robot replanned and never found that doorway
+            # again; in its replay the view had been lost, m_s 0.03, before the replan: a guard
+            # for the case with the view still in sight, not the fix of that episode, GOAL_BACK_M).
             return False
         through_door = self._doorway_t >= self._run_t0 - self.cfg.doorway_grace_s
         reported = self._obs.doorway is not None  # the control loop reports doorways
