@@ -414,8 +414,9 @@ def test_kidnapped_into_a_room_off_the_plan_replans_from_that_room() -> None:
 
 
 def test_with_the_goal_view_in_sight_another_room_is_a_misread_until_a_long_run() -> None:
-    # warehouse-4 base episode 19: backing off the office's goal view into the packing doorway,
-    # RoomNet read packing, the robot replanned from there and never found the doorway again.
+    # warehouse-4 base episode 19: closing in on the office's goal view into the packing doorway,
+    # RoomNet read packing, the robot replanned from there and never found the doorway again (in
+    # its replay the view was lost first; this is the case with the view still in sight).
     cfg = replace(CFG, goal_sight_s=2.0, room_change_cycles=60)
     sim = Sim(cfg)
     sim.to_approach()
