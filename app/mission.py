@@ -791,6 +791,9 @@ class ControlLoop:
                 self._passed = path.done()
                 return Twist() if self._passed or planned is None else planned
             self._passed = passed
+            far = self._passing.heading_for
+            if planned is None and far is not None:  # to the approach point round what is between
+                return drive_to(pose, *self._planned(pose, *far), self.exit_search.cfg)
             return twist if planned is None else planned
         if self._target_kind == "goal":
             # in sight, no pose estimate yet (too few matches with depth): close in on the view slowly

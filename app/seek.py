@@ -49,6 +49,7 @@ class SeekConfig:
     line_up_m: float = 0.1  # enter a doorway only this close to its axis ...
     line_up_rad: float = 0.06  # ... and heading along it within this
     passed_m: float = 1.0  # passed when this far beyond the doorway (the next room)
+    far_m: float = 0.5  # passing: farther than this before the approach point, go to that point first
     bearing_tol_deg: float = 12.0  # an opening is the identified transit's when the view's bearing
     #                                falls within the opening's angular width plus this
 
@@ -171,6 +172,9 @@ class DoorPass:
         self.cfg = cfg
         self.entering = False
         self.along = -math.inf  # the robot's signed distance past the doorway (m), last update
+        # far from the doorway: its approach point, for the caller to reach by way of its local
+        # plan round what lies between (None: near, the twist lines up on the axis itself)
+        self.heading_for: tuple[float, float] | None = None
 
     def update(self, pose: OdomPose, opening: Opening | None = None) -> tuple[Twist, bool]:
         """(twist, passed) for this cycle; ``opening`` is the same one, refined by later scans."""
@@ -184,6 +188,15 @@ class DoorPass:
         if along >= cfg.passed_m:
             return Twist(0.0, 0.0), True
         heading_err = wrap(o.facing_yaw - pose.yaw)
+        self.heading_for = None
+        if not self.entering and along < -(self.approach_m + cfg.far_m):
+            # Identified from across the room: the axis far out may run through a box (warehouse-8
+            # obstacles episode 6 identified the storage-yard transit 6.6 m out, and the point on
+            # the axis it pursued lay in obs-storage; it stood facing the box until RoomNet read
+            # archive). Far out, go to the approach point; the caller plans the way round.
+            ax, ay = o.approach_point(self.approach_m)
+            self.heading_for = (ax, ay)
+            return drive_to(pose, ax, ay, cfg), False
         if not self.entering:
             if abs(lateral) > cfg.line_up_m:
                 # pursue a point on the axis a little ahead (the offset closes as the robot goes);

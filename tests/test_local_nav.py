@@ -217,6 +217,28 @@ def test_door_pass_lines_up_on_the_axis_before_entering_and_ends_beyond_the_door
     assert worst <= 0.1
 
 
+def test_door_pass_from_across_the_room_heads_for_the_approach_point_not_the_axis() -> None:
+    # Far out, the axis may run through a box: the pass goes to the approach point (the caller
+    # plans the way there), and lines up on the axis only from near it.
+    o = Opening(6.05, 2.6, 1.0, 0.0, 1.2)
+    cfg = SeekConfig()
+    door_pass = DoorPass(o, 1.5, cfg)
+    pose = OdomPose(0.0, 4.0, 0.0)
+    door_pass.update(pose)
+    assert door_pass.heading_for == o.approach_point(1.5)
+    lined_up_from = None
+    for _ in range(1200):
+        twist, passed = door_pass.update(pose)
+        if passed:
+            break
+        if door_pass.heading_for is None and lined_up_from is None:
+            lined_up_from = pose
+        pose = step(pose, twist)
+    assert passed and lined_up_from is not None
+    # it stopped heading for the point only within far_m of it, along the axis
+    assert 6.05 - 1.5 - cfg.far_m - 0.05 <= lined_up_from.x
+
+
 # ---------------------------------------------------------------------------------- field guard
 
 
