@@ -169,6 +169,7 @@ class ControlLoop:
         self._frame: Frame | None = None
         self._target_kind = ""
         self._target_src = ""
+        self._target_edge: tuple[str, str] = ("", "")  # the edge the last target crossed
         self.matcher = FeatureMatcher(cfg.matching)
         self.navigator = Navigator(topomap, cfg.navigator)
         self.tracker = ScoreTracker(cfg.policy)
@@ -245,6 +246,10 @@ class ControlLoop:
             o = self._passing.opening if self._passing is not None else None
             self._last_pass = (o.x, o.y, self._target_src) if o is not None and self._target_src else None
         self._remember_false_exit(target)
+        # the same exit again from the same room (lost, init_rotate, the same plan): the search goes
+        # on from where it left off
+        again = not came_through and target.kind == "transit" and _edge_key(target) == self._target_edge
+        self._target_edge = _edge_key(target)
         self._target_id = target.id
         self._target_kind = target.kind
         self._target_src = _source_room(target)
@@ -255,7 +260,10 @@ class ControlLoop:
         self.homing.reset()
         self._last_bearing = None
         # A new room (a transit reached) or a new start: the openings seen so far belong elsewhere.
-        self.openings.clear()
+        if again:
+            self.openings.carry_over()
+        else:
+            self.openings.clear()
         self._passing = None
         self._passed = False
         self._in_next = 0

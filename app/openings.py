@@ -53,6 +53,7 @@ class Opening:
     sightings: int = 1
     rejected: bool = False
     excluded: bool = False  # passed once without leaving the room: no exit, not even by bearing
+    looked_before: int = 0  # crossed off in this many earlier legs seeking the same exit
     id: int = 0
     range_m: float = 1.0  # distance from the scanner when seen (a nearer sighting weighs more)
     weight: float = 0.0  # sum of the sightings' weights
@@ -265,6 +266,18 @@ class OpeningMemory:
                 range_m=min(m.range_m, o.range_m),
             )
 
+    def carry_over(self) -> None:
+        """The same exit sought again from the same room (its leg timed out, or the search ran
+        dry): the openings stay, and those crossed off become candidates again, after the ones not
+        yet looked at (warehouse-8 obstacles episode 8 searched the 24 m aisle from its east end,
+        visited the near doorways, timed out; the retry, from a cleared memory, visited them again,
+        and it reached the office doorway at the far end as the second leg timed out)."""
+        again = [o.rejected and not o.excluded for o in self.openings]
+        self.openings = [
+            replace(o, rejected=False, looked_before=o.looked_before + 1) if a else o
+            for o, a in zip(self.openings, again, strict=True)
+        ]
+
     def reject(self, opening_id: int) -> None:
         self.openings = [replace(o, rejected=True) if o.id == opening_id else o for o in self.openings]
 
@@ -283,14 +296,15 @@ class OpeningMemory:
         ]
 
     def candidates(self, pose: OdomPose) -> list[Opening]:
-        """Unrejected openings seen often enough, nearest approach point first."""
+        """Unrejected openings seen often enough: those not looked at in an earlier leg first, then
+        the nearest approach point first."""
         ok = [o for o in self.openings if not o.rejected and o.sightings >= self.cfg.min_sightings]
 
         def dist(o: Opening) -> float:
             ax, ay = o.approach_point(self.cfg.approach_m)
             return math.hypot(ax - pose.x, ay - pose.y)
 
-        return sorted(ok, key=dist)
+        return sorted(ok, key=lambda o: (o.looked_before, dist(o)))
 
     def get(self, opening_id: int) -> Opening | None:
         return next((o for o in self.openings if o.id == opening_id), None)

@@ -175,6 +175,25 @@ def test_memory_merges_drops_openings_seenthrough_a_nearer_one_and_orders_by_dis
     assert [round(o.x, 1) for o in mem.candidates(here)] == [6.1]
 
 
+
+def test_the_same_exit_sought_again_looks_first_where_it_has_not_looked() -> None:
+    # A leg timed out after crossing off the two near openings; the retry from the same room keeps
+    # them, behind the far one it never reached, and an opening passed without leaving stays out.
+    mem = OpeningMemory(OpeningConfig(min_sightings=1))
+    here = OdomPose(2.0, 2.5, 0.0)
+    near, middle, far = (Opening(3.0, 5.05, 0.0, 1.0, 1.0), Opening(6.05, 2.6, 1.0, 0.0, 1.2),
+                         Opening(12.0, 5.05, 0.0, 1.0, 1.2))
+    passed = Opening(2.0, -0.05, 0.0, -1.0, 1.0)
+    mem.add([near, middle, far, passed])
+    mem.exclude_near(2.0, -0.05, 0.3)
+    for o in mem.candidates(here)[:2]:
+        mem.reject(o.id)
+    assert [round(o.x, 1) for o in mem.candidates(here)] == [12.0]
+    mem.carry_over()
+    assert [round(o.x, 1) for o in mem.candidates(here)] == [12.0, 3.0, 6.0]
+    mem.clear()
+    assert mem.candidates(here) == []
+
 # --------------------------------------------------------------------------- exit search, pass
 
 

@@ -1,5 +1,5 @@
-"""Replays of evaluation episodes lost to the scene's boxes and shelves: the robot beside a box it
-must not back onto, and the way round a shelf's end to the doorway behind it."""
+"""Replays of evaluation episodes lost to the scene's boxes and shelves: the way round a box on a
+doorway's axis, and the way round a shelf's end to the doorway behind it."""
 
 from __future__ import annotations
 
@@ -8,15 +8,20 @@ from _replay import replay_episode
 
 
 @pytest.mark.slow
-def test_beside_a_box_the_robot_does_not_shuttle_its_blind_rear_onto_it() -> None:
-    """warehouse-8 obstacles, episode 0 (storage -> yard): from 120 s the robot stands between
-    rack-2 and the variant's box, wanting a turn in place the interlock holds. On 2f476aa the
-    make-room allowance, renewed each time the field let the turn through as an arc, shuttled it
-    3 cm forward and 3.5 cm back every second, its blind rear touching the box 18 times from 260 s
-    on. The allowance is renewed only by a turn in place now."""
-    ep, result, _ = replay_episode("warehouse-8", 0, max_time_s=275.0, variant="obstacles")
+def test_a_transit_identified_across_the_room_is_reached_round_the_box_on_its_axis() -> None:
+    """warehouse-8 obstacles, episode 0 (storage -> yard): the storage-yard transit is identified
+    from 6.6 m out, with obs-storage on the doorway's axis 6 m before it. Until 32d9182 the door
+    pass pursued a point on the axis, inside the box: the robot stood facing it until RoomNet read
+    archive, replanned, and was lost at 600 s (from 120 s it stood between rack-2 and the box, where
+    on 2f476aa the make-room allowance shuttled its blind rear onto the box 18 times:
+    tests/test_mission.py has that rule). Far out, the pass now heads for the approach point by
+    way of the local plan: through the doorway at about 70 s and at the goal at about 105 s."""
+    ep, result, logs = replay_episode("warehouse-8", 0, max_time_s=275.0, variant="obstacles")
     assert (ep.start_room, ep.goal_room) == ("storage", "yard")
-    assert result.collisions == 0
+    reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
+    assert any("storage->yard reached (through opening" in r for r in reached), reached
+    assert result.success and result.collisions == 0, (result.final_state, result.reason)
+    assert result.replans == 0
 
 
 @pytest.mark.slow

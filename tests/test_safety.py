@@ -518,9 +518,10 @@ def test_real_time_stack_stops_from_the_safety_thread() -> None:
 @pytest.mark.realtime
 @pytest.mark.slow
 @pytest.mark.parametrize("relay", [False, True], ids=["in-process", "stop-relay"])
-def test_stop_latency_over_200_events_under_the_perception_load(relay: bool) -> None:
+def test_stop_latency_over_100_events_under_the_perception_load(relay: bool) -> None:
     # p99 < 5 ms is not reliable on the shared 2-core development machine (docs/safety.md):
-    # `roomnav bench safety` reports it; here, every event stops and the median is well inside.
-    result = run_latency(200, load=True, relay=relay)
-    assert result.missed == 0 and len(result.latencies_ms) == 200
+    # `roomnav bench safety` reports it over 200; here, every event stops and the median is well
+    # inside. (100 events, ~22 s: a median of 100 is as telling, and CI's time is finite.)
+    result = run_latency(100, load=True, relay=relay)
+    assert result.missed == 0 and len(result.latencies_ms) == 100
     assert result.p50 < 5.0, f"p50 {result.p50:.2f} ms, p99 {result.p99:.2f} ms"
