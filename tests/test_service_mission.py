@@ -1,14 +1,16 @@
 """A whole mission in the real-time simulator, driven only through the control socket: `roomnav
-run` with the sim backends, the demo's start (the dock) and the demo's goal picture (the packing
-room, seeded, confirmed by the map), sent by `roomnav goal PICTURE`, watched through the notify
-socket's STATUS= lines. The configuration is the demo map's site tuning (its roomnav.toml) with
-the service's sections.
+run` with the sim backends, a start in storage and the demo's goal picture (the packing room,
+seeded, confirmed by the map), sent by `roomnav goal PICTURE`, watched through the notify socket's
+STATUS= lines. The configuration is the demo map's site tuning (its roomnav.toml) with the
+service's sections.
 
 This test is about the service path (socket, notify, real-time drivers and threads); the
-navigation itself is tested lock-step, where it is deterministic. dock -> storage -> packing: two
-doorways, 93.7 s lock-step. (Until 2026-12-21 the goal was the office: the storage -> packing
-doorway was paired with packing's pillar and called passed short of the door, and in real time the
-search ran past 600 s; app/openings.py's free-standing rule fixed that.)
+navigation itself is tested lock-step, where it is deterministic (the demo's whole dock -> storage
+-> packing mission: tests/test_mission.py). storage -> packing: one doorway, 45.1 s lock-step.
+(Until 2026-12-24 it started at the dock, 93.7 s lock-step, the longest test in CI's real-time
+pass; until 2026-12-21 the goal was the office: the storage -> packing doorway was paired with
+packing's pillar and called passed short of the door, and in real time the search ran past 600 s;
+app/openings.py's free-standing rule fixed that.)
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ from app.sim_goals import confirmed_goal_view
 
 pytestmark = pytest.mark.realtime  # wall-clock timing: CI runs it alone (pyproject.toml)
 
-MISSION_TIMEOUT_S = 300.0  # real time; the same mission lock-step takes 93.7 simulated seconds
+MISSION_TIMEOUT_S = 300.0  # real time; the same mission lock-step takes 45.1 simulated seconds
+START = "storage"
 GOAL_ROOM = DEMO_GOAL_ROOM
 GOAL_SEED = DEMO_GOAL_SEED
 
@@ -41,6 +44,7 @@ def test_a_mission_through_the_control_socket(tmp_path: Path) -> None:
     sock = tmp_path / "control.sock"
     config = tmp_path / "sim.toml"
     table = sim_table(sock)
+    table["sim"]["start"] = START
     site = tomllib.loads((demo_map_dir() / "roomnav.toml").read_text())
     table["policy"] = site["policy"]
     table["navigator"] = site["navigator"]
