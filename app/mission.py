@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
+from app.avoidance import across_centre, avoid, corridor_free, field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, Config, FootprintConfig, PolicyConfig
 from app.door_plan import DoorPath, DoorPlanConfig, Echoes, Passage, plan_through
 from app.goal import Goal
@@ -73,6 +73,8 @@ VANTAGE_STEP_M = 6.0  # ... each at most this far from the last (openings seen o
 #                       first; 3 m vantages never reached the far end of warehouse-8's 24 m aisle)
 VANTAGE_SLACK_S = 15.0  # ... and given up (look from where the robot stands) when not reached in this
 #                        long plus the way at half the seek speed (30 s gave up a 6 m one under way)
+VANTAGE_NARROW_M = 4.0  # ... and, where the room is narrower than this across the way there, on its
+#                         middle line (warehouse-8's 3 m aisle: see _new_vantage)
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 DOOR_REPLAN_S = 2.0  # a door plan in use is renewed this often (the far side comes into view) ...
 DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
@@ -309,7 +311,13 @@ class ControlLoop:
             d = min(float(f) - 0.6, VANTAGE_STEP_M)
             if d < 1.0:
                 continue
-            x, y = pose.to_odom(d * math.cos(h), d * math.sin(h))
+            # In a narrow room, look from its middle line: a goal picture taken from there facing a
+            # long wall is seen from the wall's side at more than twice its scale and matches
+            # nothing (warehouse-8 base episode 15, the aisle 3 m wide, its goal 2.2 m from the north
+            # wall facing it: the search walked the aisle 0.8 m from that wall, passed 1.3 m from
+            # the goal twice and never saw its view).
+            ax, ay = across_centre(pts, d * math.cos(h), d * math.sin(h), float(h), 0.5, VANTAGE_NARROW_M)
+            x, y = pose.to_odom(ax, ay)
             probe = Opening(x, y, 0.0, 0.0, 0.0)
             if self._entry is not None and self._behind_entry(x, y):
                 continue  # back out through the doorway it came by (seen or not as an opening)
