@@ -133,29 +133,6 @@ def corridor_free(points: FloatArray, headings: FloatArray, half_width: float, f
     return np.maximum(out, 0.0)
 
 
-def across_centre(
-    points: FloatArray, x: float, y: float, heading: float, band_m: float, max_width_m: float
-) -> tuple[float, float]:
-    """(x, y) moved across ``heading`` to the middle of the free span there: the nearest echoes
-    left and right of it within ``band_m`` along the heading (points and (x, y) in one frame).
-    Unchanged where either side shows no echo or the span is wider than ``max_width_m``."""
-    if points.shape[0] == 0:
-        return x, y
-    c, s = math.cos(heading), math.sin(heading)
-    rx, ry = points[:, 0] - x, points[:, 1] - y
-    along = c * rx + s * ry
-    across = -s * rx + c * ry
-    band = np.abs(along) <= band_m
-    left, right = across[band & (across > 0)], across[band & (across < 0)]
-    if left.size == 0 or right.size == 0:
-        return x, y
-    lo, hi = float(right.max()), float(left.min())
-    if hi - lo > max_width_m:
-        return x, y
-    mid = 0.5 * (lo + hi)
-    return x - s * mid, y + c * mid
-
-
 def _theta_d(desired: Twist, cfg: AvoidanceConfig) -> float:
     limit = math.radians(cfg.max_heading_deg)
     return float(np.clip(desired.angular * cfg.heading_lookahead_s, -limit, limit))

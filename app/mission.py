@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from app.avoidance import across_centre, avoid, corridor_free, field_guard, nudge_through, scan_points
+from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, Config, FootprintConfig, PolicyConfig
 from app.door_plan import DoorPath, DoorPlanConfig, Echoes, Passage, plan_through
 from app.goal import Goal
@@ -35,7 +35,7 @@ from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
 from app.navigator import Mode, NavCommand, Navigator, Observation, Target, TargetReport
 from app.odometry import OdomPose, WheelOdometry, wrap
-from app.openings import Opening, OpeningMemory, find_openings, in_passage, through
+from app.openings import Opening, OpeningMemory, across_centre, find_openings, in_passage, through
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear

@@ -272,10 +272,10 @@ class OpeningMemory:
         yet looked at (warehouse-8 obstacles episode 8 searched the 24 m aisle from its east end,
         visited the near doorways, timed out; the retry, from a cleared memory, visited them again,
         and it reached the office doorway at the far end as the second leg timed out)."""
-        again = [o.rejected and not o.excluded for o in self.openings]
         self.openings = [
-            replace(o, rejected=False, looked_before=o.looked_before + 1) if a else o
-            for o, a in zip(self.openings, again, strict=True)
+            replace(o, rejected=False, looked_before=o.looked_before + 1)
+            if o.rejected and not o.excluded else o
+            for o in self.openings
         ]
 
     def reject(self, opening_id: int) -> None:
@@ -342,9 +342,31 @@ def in_passage(points: npt.NDArray[np.float64], max_width_m: float, band_m: floa
     boxes): echoes on both sides within ``band_m`` of the axle, the nearest left and the nearest
     right no farther apart than that. ``points`` are scan echoes in the axle frame (x ahead, y
     left). The navigator takes it for a doorway passed (a room can change only through one)."""
+    span = free_span(points, band_m)
+    return span is not None and span[1] - span[0] <= max_width_m
+
+
+def free_span(points: npt.NDArray[np.float64], band_m: float) -> tuple[float, float] | None:
+    """(right, left): the nearest echoes right (y < 0) and left (y > 0) of the origin within
+    ``band_m`` of it along x, as y; None where either side shows none."""
     beside = points[np.abs(points[:, 0]) <= band_m]
     left = beside[beside[:, 1] > 0.0, 1]
     right = beside[beside[:, 1] < 0.0, 1]
     if left.size == 0 or right.size == 0:
-        return False
-    return float(left.min() - right.max()) <= max_width_m
+        return None
+    return float(right.max()), float(left.min())
+
+
+def across_centre(
+    points: npt.NDArray[np.float64], x: float, y: float, heading: float, band_m: float, max_width_m: float
+) -> tuple[float, float]:
+    """(x, y) moved across ``heading`` to the middle of the free span there (``free_span`` in the
+    frame of (x, y) facing ``heading``; points and (x, y) in one frame). Unchanged where either
+    side shows no echo or the span is wider than ``max_width_m``."""
+    c, s = math.cos(heading), math.sin(heading)
+    rx, ry = points[:, 0] - x, points[:, 1] - y
+    span = free_span(np.column_stack((c * rx + s * ry, -s * rx + c * ry)), band_m)
+    if span is None or span[1] - span[0] > max_width_m:
+        return x, y
+    mid = 0.5 * (span[0] + span[1])
+    return x - s * mid, y + c * mid

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from app.avoidance import across_centre, avoid, field_guard, rect_distance, rollout_poses, scan_points
+from app.avoidance import avoid, field_guard, rect_distance, rollout_poses, scan_points
 from app.config import AvoidanceConfig, FootprintConfig
 from hal.sick_s300 import BEAMS, MAX_RANGE_M, beam_angles
 from hal.types import Scan, Twist
@@ -195,27 +195,3 @@ def test_the_field_guard_lets_through_again_what_it_let_through(seed: int) -> No
         outcomes.add("stop" if once == Twist() else "full" if once == Twist(float(v), float(w)) else "cut")
     assert "full" in outcomes and len(outcomes) >= 2  # the scene lets some through and refuses some
 
-
-def _corridor(left: float, right: float, yaw: float) -> np.ndarray:
-    """Echoes of two walls along x, at y = left and y = right, turned by yaw about the origin."""
-    x = np.arange(0.0, 8.0, 0.05)
-    pts = np.concatenate([np.column_stack((x, np.full_like(x, left))),
-                          np.column_stack((x, np.full_like(x, right)))])
-    c, s = math.cos(yaw), math.sin(yaw)
-    return pts @ np.array([[c, s], [-s, c]])
-
-
-@pytest.mark.parametrize("yaw", [0.0, 0.5, -2.0])
-def test_a_vantage_point_in_a_narrow_room_moves_to_its_middle_line(yaw: float) -> None:
-    # warehouse-8's aisle, 3 m wide, the robot 0.8 m from its north wall, looking 6 m along it
-    c, s = math.cos(yaw), math.sin(yaw)
-    x, y = across_centre(_corridor(0.8, -2.2, yaw), 6.0 * c, 6.0 * s, yaw, 0.5, 4.0)
-    assert (x, y) == pytest.approx((6.0 * c + 0.7 * s, 6.0 * s - 0.7 * c), abs=1e-9)
-
-
-def test_a_vantage_point_in_a_wide_room_or_beside_one_wall_stays() -> None:
-    wide = _corridor(0.8, -4.2, 0.0)  # 5 m across: wider than the 4 m limit
-    assert across_centre(wide, 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)
-    one_wall = _corridor(0.8, 0.8, 0.0)  # nothing seen on the right
-    assert across_centre(one_wall, 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)
-    assert across_centre(np.zeros((0, 2)), 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 from test_avoidance import ray_cast
 
@@ -18,7 +19,15 @@ from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.matching import FeatureMatcher, MatchResult
 from app.mission import arc_for_turn
 from app.odometry import OdomPose, WheelOdometry, wrap
-from app.openings import Opening, OpeningConfig, OpeningMemory, find_openings, in_passage, through
+from app.openings import (
+    Opening,
+    OpeningConfig,
+    OpeningMemory,
+    across_centre,
+    find_openings,
+    in_passage,
+    through,
+)
 from app.seek import DoorPass, ExitSearch, SeekConfig, SeekPhase, opening_for_bearing
 from hal.diffdrive import DiffDrive
 from hal.sim.s300_emulator import field_flags
@@ -175,7 +184,6 @@ def test_memory_merges_drops_openings_seenthrough_a_nearer_one_and_orders_by_dis
     assert [round(o.x, 1) for o in mem.candidates(here)] == [6.1]
 
 
-
 def test_the_same_exit_sought_again_looks_first_where_it_has_not_looked() -> None:
     # A leg timed out after crossing off the two near openings; the retry from the same room keeps
     # them, behind the far one it never reached, and an opening passed without leaving stays out.
@@ -193,6 +201,7 @@ def test_the_same_exit_sought_again_looks_first_where_it_has_not_looked() -> Non
     assert [round(o.x, 1) for o in mem.candidates(here)] == [12.0, 3.0, 6.0]
     mem.clear()
     assert mem.candidates(here) == []
+
 
 # --------------------------------------------------------------------------- exit search, pass
 
@@ -459,3 +468,28 @@ def test_a_turn_the_interlock_holds_becomes_an_arc_forward_else_backward_else_st
     # any other twist is cut to the radius, as the interlock cuts it
     assert arc(walled, Twist(0.1, 1.0)) == Twist(0.1, 0.1 / radius)
     assert arc(walled, Twist(0.1, 0.1)) == Twist(0.1, 0.1)
+
+
+def _corridor(left: float, right: float, yaw: float) -> np.ndarray:
+    """Echoes of two walls along x, at y = left and y = right, turned by yaw about the origin."""
+    x = np.arange(0.0, 8.0, 0.05)
+    pts = np.concatenate([np.column_stack((x, np.full_like(x, left))),
+                          np.column_stack((x, np.full_like(x, right)))])
+    c, s = math.cos(yaw), math.sin(yaw)
+    return pts @ np.array([[c, s], [-s, c]])
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.5, -2.0])
+def test_a_vantage_point_in_a_narrow_room_moves_to_its_middle_line(yaw: float) -> None:
+    # warehouse-8's aisle, 3 m wide, the robot 0.8 m from its north wall, looking 6 m along it
+    c, s = math.cos(yaw), math.sin(yaw)
+    x, y = across_centre(_corridor(0.8, -2.2, yaw), 6.0 * c, 6.0 * s, yaw, 0.5, 4.0)
+    assert (x, y) == pytest.approx((6.0 * c + 0.7 * s, 6.0 * s - 0.7 * c), abs=1e-9)
+
+
+def test_a_vantage_point_in_a_wide_room_or_beside_one_wall_stays() -> None:
+    wide = _corridor(0.8, -4.2, 0.0)  # 5 m across: wider than the 4 m limit
+    assert across_centre(wide, 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)
+    one_wall = _corridor(0.8, 0.8, 0.0)  # nothing seen on the right
+    assert across_centre(one_wall, 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)
+    assert across_centre(np.zeros((0, 2)), 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)
