@@ -83,8 +83,13 @@ BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its d
 #                    around it); counted over the mission, not the leg: in warehouse-4's obstacle
 #                    episodes the leg's time-out (and the retry that plans the same edge again) came first
 GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close, then turn to its yaw
-GOAL_POS_TOL_M = 0.2  # goal reached: a fresh estimate from the goal view puts it this close ...
+# goal reached: a fresh estimate from the goal view puts it this close (where the robot settles at
+# the estimate, GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M; 0.2 until 2026-12-24: on the warehouse-4 goal
+# views rendered 0.2 m and +-8 deg off their poses it took 124 of 240 and 0.25 takes 200, at 0.4 m
+# 3 of 238, at 0.6-1.3 m none of 620) ...
+GOAL_POS_TOL_M = 0.25
 GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
+GOAL_YAW_AIM_RAD = math.radians(3.0)  # the turn to the goal's heading goes on, proportional, to this
 GOAL_TURN_DRIFT_M = 0.15  # turning to the goal's heading, the robot may drift this much further off
 GOAL_TURN_STALL_S = 3.0  # a turn to the goal's heading that gains under 0.1 rad in this long ...
 #                          is made the other way round instead
@@ -771,14 +776,18 @@ class ControlLoop:
             away = math.hypot(goal.x - pose.x, goal.y - pose.y)
             if self._at_goal_est is not None and away > GOAL_REFUTE_AWAY_M:
                 self._at_goal_est = None  # (refinements of the held estimate move it 0.1-0.2 m)
-            # (once turning there, a few centimetres of drift in the turn are no reason to drive
-            # back: 0.1 m from a goal behind it, that drive is a turn too, and the two took turns)
-            turning = self._goal_turn is not None and away <= GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M
-            if away > GOAL_ARRIVE_M and not turning:
+            # (once turning there, or turned, a few centimetres of drift in the turn, or a
+            # refinement of the estimate, are no reason to drive back: 0.1 m from a goal behind it,
+            # that drive is a turn too, and the two took turns; beside a wall, the robot turned
+            # away from the goal view to drive the last 0.1 m, could not, and turned back, until
+            # its time-out 0.2 m from the goal: warehouse-4 obstacles episode 9)
+            there = self._goal_turn is not None or self._at_goal_est is not None
+            if homing_drives_on(away, there):
                 self._goal_turn = None
                 return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
-            if abs(wrap(goal.yaw - pose.yaw)) > GOAL_YAW_TOL_RAD:
-                return self._turn_to_goal_yaw(pose, goal.yaw)
+            yaw = final_goal_yaw(goal, self.homing.latest(self._now, GOAL_FRESH_S), self.homing.cfg.agree_m)
+            if abs(wrap(yaw - pose.yaw)) > GOAL_YAW_TOL_RAD:
+                return self._turn_to_goal_yaw(pose, yaw)
             self._goal_turn = None
             if self._at_goal_est is None:
                 self._at_goal_est = self._now
@@ -791,6 +800,12 @@ class ControlLoop:
                 log.info("goal_estimate_refuted", x=round(goal.x, 2), y=round(goal.y, 2), why=verdict)
                 self.homing.refute(goal.x, goal.y)
                 self._drop_goal_estimate()
+                return Twist()
+            # facing its way within the stop rule's tolerance: on to the heading itself, slowly
+            # (6 degrees off, a goal view 1.5 m away scored m_s 0.20, under GOAL_M_S_AT; at its
+            # heading 0.42: warehouse-4 obstacles episode 9)
+            if abs(wrap(yaw - pose.yaw)) > GOAL_YAW_AIM_RAD:
+                return turn_to(pose, yaw, self.exit_search.cfg)
             return Twist()
         if self._exit is not None:
             if self._exit.goal is not None:  # going to the approach point: by way of the local plan
@@ -1089,6 +1104,29 @@ def view_confirms_held_goal(
     if not abs(match.scale_ratio - 1.0) <= policy.goal_scale_tol:  # NaN fails too
         return False
     return abs(bearing(match, policy)) <= math.radians(policy.goal_bearing_deg)  # NaN fails too
+
+
+def homing_drives_on(away_m: float, there: bool) -> bool:
+    """Homing drives on to the goal estimate ``away_m`` off: until GOAL_ARRIVE_M from it, and, once
+    ``there`` (turning to its heading or turned), only when it has moved past GOAL_ARRIVE_M +
+    GOAL_TURN_DRIFT_M, not for the drift of the turn or a refinement of the estimate."""
+    if there:
+        return away_m > GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M
+    return away_m > GOAL_ARRIVE_M
+
+
+def final_goal_yaw(held: GoalEstimate, fresh: GoalEstimate | None, agree_m: float) -> float:
+    """The heading to turn to at the goal estimate ``held``: the ``fresh`` estimate's (this frame's)
+    where it agrees with the held one within ``agree_m``, since the stop rule judges the heading by
+    the fresh one; else the held one's.
+
+    The held heading is a median over estimates from up to a few metres off. At the goal the fresh
+    one differed from it by 8 degrees, the turn ended within GOAL_YAW_TOL_RAD of the held heading,
+    and the stop rule, 8.1 degrees off by the fresh one, never took it (warehouse-4 obstacles
+    episode 9: m_s 0.16 at 157 degrees, 0.42 at the goal's 165)."""
+    if fresh is not None and math.hypot(fresh.x - held.x, fresh.y - held.y) <= agree_m:
+        return fresh.yaw
+    return held.yaw
 
 
 def goal_estimate_verdict(now: float, arrived: float, last_estimate_t: float | None) -> str | None:

@@ -203,3 +203,23 @@ def test_a_goal_estimate_is_stale_only_counted_from_the_arrival_at_it_too() -> N
         t += 0.5
     end = arrived + GOAL_REFUTE_S
     assert goal_estimate_verdict(end, arrived, end - 0.5) == "unconfirmed"
+
+
+def test_at_the_goal_estimate_homing_turns_on_the_spot_and_to_this_frames_heading() -> None:
+    """Beside a wall the robot settled 0.2 m from the goal, could not drive the last 0.1 m and
+    turned away from the goal view and back until its time-out (warehouse-4 obstacles episode 9).
+    Once there, homing drives again only past GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M; and it turns to the
+    heading of this frame's estimate where that agrees with the held one."""
+    from app.homing import GoalEstimate
+    from app.mission import GOAL_ARRIVE_M, GOAL_TURN_DRIFT_M, final_goal_yaw, homing_drives_on
+
+    assert homing_drives_on(GOAL_ARRIVE_M + 0.05, there=False)
+    assert not homing_drives_on(GOAL_ARRIVE_M - 0.01, there=False)
+    assert not homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M - 0.01, there=True)  # 0.2 m: stays
+    assert homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M + 0.05, there=True)  # moved on: drives
+    held = GoalEstimate(10.0, 1.0, 2.0, math.radians(157.0), 60, 0.2)
+    fresh = GoalEstimate(10.4, 1.05, 1.95, math.radians(165.0), 80, 0.2)
+    assert final_goal_yaw(held, fresh, 0.4) == fresh.yaw
+    assert final_goal_yaw(held, None, 0.4) == held.yaw
+    wrong = GoalEstimate(10.4, 3.5, 0.5, math.radians(20.0), 80, 2.9)  # a stray solve, metres off
+    assert final_goal_yaw(held, wrong, 0.4) == held.yaw
