@@ -200,6 +200,7 @@ class ControlLoop:
         self._goal_backed = 0.0  # m backed off toward the goal view (seen too large) for this target
         self._at_goal_est: float | None = None  # when the robot arrived at homing's goal estimate
         self._goal_turn: tuple[float, float, float] | None = None  # (since, yaw then, direction)
+        self._settle_off = False  # the last turn to the goal's heading was cut: homing drives on again
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -281,6 +282,7 @@ class ControlLoop:
         self._transit_reached = False
         self._goal_backed = 0.0
         self._at_goal_est = None
+        self._settle_off = False
         self._room_backed = 0.0
         pose = self.odometry.pose
         self._entry = (pose.x, pose.y) if came_through else None
@@ -390,6 +392,7 @@ class ControlLoop:
         self.homing.drop()
         self._goal_est = None
         self._at_goal_est = None
+        self._settle_off = False
         self._goal_turn = None
 
     def _observe_openings(self, pose: OdomPose) -> None:
@@ -750,6 +753,14 @@ class ControlLoop:
             self.cfg.policy.avoidance, self.cfg.safety.footprint, back.linear, self._recovery_clear,
         )
 
+    def _may_turn_in_place(self, turn: Twist) -> bool:
+        """``turn`` (in place) goes through as it is: the field guard, the interlock's turning
+        radius and the remembered rear all let it."""
+        scan = self.lidar.latest()
+        if scan is None or not self._turn_in_place or not self._recovery_clear(turn):
+            return False
+        return field_guard(scan, turn, self.cfg.policy.avoidance, self.cfg.safety.footprint) == turn
+
     def _slow_back(self) -> Twist:
         """The one slow reverse every backing move uses (stuck back-off, make-room, the backward
         turn arc, the goal back-off): half the interlock's blind-reversing limit."""
@@ -787,8 +798,9 @@ class ControlLoop:
             # that drive is a turn too, and the two took turns; beside a wall, the robot turned
             # away from the goal view to drive the last 0.1 m, could not, and turned back, until
             # its time-out 0.2 m from the goal: warehouse-4 obstacles episode 9)
-            there = self._goal_turn is not None or self._at_goal_est is not None
-            if homing_drives_on(away, there):
+            there = (self._goal_turn is not None or self._at_goal_est is not None) and not self._settle_off
+            off = abs(wrap(math.atan2(goal.y - pose.y, goal.x - pose.x) - pose.yaw))
+            if homing_drives_on(away, there, off > self.exit_search.cfg.turn_in_place_rad):
                 self._goal_turn = None
                 return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
             yaw = final_goal_yaw(goal, self.homing.latest(self._now, GOAL_FRESH_S), self.homing.cfg.agree_m)
@@ -811,7 +823,13 @@ class ControlLoop:
             # (6 degrees off, a goal view 1.5 m away scored m_s 0.20, under GOAL_M_S_AT; at its
             # heading 0.42: warehouse-4 obstacles episode 9)
             if abs(wrap(yaw - pose.yaw)) > GOAL_YAW_AIM_RAD:
-                return turn_to(pose, yaw, self.exit_search.cfg)
+                fine = turn_to(pose, yaw, self.exit_search.cfg)
+                if self._may_turn_in_place(fine):
+                    return fine
+                # Cut (a wall beside the goal): no backing off the goal to make room, and no
+                # standing on the spot either; homing drives on to the estimate as it did before
+                # (warehouse-4 base episode 9 crept 2 m back along the wall making room for it).
+                self._settle_off = True
             return Twist()
         if self._exit is not None:
             if self._exit.goal is not None:  # going to the approach point: by way of the local plan
@@ -1084,7 +1102,10 @@ def goal_turn(
     if turn is None:
         turn = (now, pose.yaw, 1.0 if err >= 0.0 else -1.0)
     elif now - turn[0] >= GOAL_TURN_STALL_S:
-        stalled = abs(wrap(pose.yaw - turn[1])) < 0.1
+        # gained in the turn's own direction: the stuck recovery's turn the other way is no gain
+        # (warehouse-8 dim episode 5 stood 0.14 m from its goal, its clockwise turn cut by a wall,
+        # the recovery's 14 degrees anticlockwise kept it from going the long way, until time-out)
+        stalled = turn[2] * wrap(pose.yaw - turn[1]) < 0.1
         turn = (now, pose.yaw, -turn[2] if stalled else turn[2])
     if turn[2] * err >= 0.0:  # the short way (again, once the long way is past half round)
         return turn_to(pose, yaw, cfg), turn
@@ -1131,11 +1152,14 @@ def room_to_turn(
     return None
 
 
-def homing_drives_on(away_m: float, there: bool) -> bool:
+def homing_drives_on(away_m: float, there: bool, aside: bool = False) -> bool:
     """Homing drives on to the goal estimate ``away_m`` off: until GOAL_ARRIVE_M from it, and, once
     ``there`` (turning to its heading or turned), only when it has moved past GOAL_ARRIVE_M +
-    GOAL_TURN_DRIFT_M, not for the drift of the turn or a refinement of the estimate."""
-    if there:
+    GOAL_TURN_DRIFT_M, not for the drift of the turn or a refinement of the estimate. An estimate
+    that close and ``aside`` (beyond the drive's turn-in-place angle) counts as reached too: the
+    drive there would be a turn in place first, and beside a wall that turn was cut again and again
+    while the robot stood 0.14 m from its goal (warehouse-8 dim episode 5)."""
+    if there or aside:
         return away_m > GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M
     return away_m > GOAL_ARRIVE_M
 

@@ -184,6 +184,9 @@ def test_a_turn_to_the_goal_heading_that_stalls_is_made_the_long_way_round() -> 
     _, turn = goal_turn(0.0, OdomPose(0.0, 0.0, 0.0), goal_yaw, None, cfg)
     _, kept = goal_turn(GOAL_TURN_STALL_S, OdomPose(0.0, 0.0, -0.5), goal_yaw, turn, cfg)
     assert kept[2] == turn[2] == -1.0
+    # turned 14 degrees the other way meanwhile (the stuck recovery's turn): no gain, reversed
+    _, back = goal_turn(GOAL_TURN_STALL_S, OdomPose(0.0, 0.0, math.radians(14.0)), goal_yaw, turn, cfg)
+    assert back[2] == 1.0
 
 
 def test_a_goal_estimate_is_stale_only_counted_from_the_arrival_at_it_too() -> None:
@@ -217,6 +220,9 @@ def test_at_the_goal_estimate_homing_turns_on_the_spot_and_to_this_frames_headin
     assert not homing_drives_on(GOAL_ARRIVE_M - 0.01, there=False)
     assert not homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M - 0.01, there=True)  # 0.2 m: stays
     assert homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M + 0.05, there=True)  # moved on: drives
+    # 0.15 m off and behind: the drive there would be a turn in place first; turn to the heading
+    assert not homing_drives_on(GOAL_ARRIVE_M + 0.05, there=False, aside=True)
+    assert homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M + 0.05, there=False, aside=True)
     held = GoalEstimate(10.0, 1.0, 2.0, math.radians(157.0), 60, 0.2)
     fresh = GoalEstimate(10.4, 1.05, 1.95, math.radians(165.0), 80, 0.2)
     assert final_goal_yaw(held, fresh, 0.4) == fresh.yaw
