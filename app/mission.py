@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from app.avoidance import avoid, corridor_free, field_guard, field_sweep_radius, nudge_through, scan_points
+from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, Config, FootprintConfig, PolicyConfig
 from app.door_plan import DoorPath, DoorPlanConfig, Echoes, Passage, plan_through
 from app.goal import Goal
@@ -75,8 +75,6 @@ VANTAGE_SLACK_S = 15.0  # ... and given up (look from where the robot stands) wh
 #                        long plus the way at half the seek speed (30 s gave up a 6 m one under way)
 VANTAGE_NARROW_M = 4.0  # ... and, where the room is narrower than this across the way there, on its
 #                         middle line (warehouse-8's 3 m aisle: see _new_vantage)
-VANTAGE_TURN_MARGIN_M = 0.05  # a vantage point has no echo within the field's sweep and this ...
-VANTAGE_BACK_STEP_M = 0.25  # ... found stepping back toward the robot this far at a time (room_to_turn)
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 DOOR_REPLAN_S = 2.0  # a door plan in use is renewed this often (the far side comes into view) ...
 DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
@@ -315,7 +313,6 @@ class ControlLoop:
         headings = np.radians(np.arange(-135.0, 136.0, 10.0))
         free = corridor_free(pts, headings, self.cfg.safety.footprint.half_width_m + 0.1,
                              self.cfg.safety.footprint.front_m)
-        sweep = field_sweep_radius(self.cfg.policy.avoidance, self.cfg.safety.footprint)
         best, best_score = None, 0.0
         for h, f in zip(headings, free, strict=True):
             d = min(float(f) - 0.6, VANTAGE_STEP_M)
@@ -327,10 +324,7 @@ class ControlLoop:
             # wall facing it: the search walked the aisle 0.8 m from that wall, passed 1.3 m from
             # the goal twice and never saw its view).
             ax, ay = across_centre(pts, d * math.cos(h), d * math.sin(h), float(h), 0.5, VANTAGE_NARROW_M)
-            spot = room_to_turn(pts, (ax, ay), float(h), sweep)
-            if spot is None:
-                continue
-            x, y = pose.to_odom(*spot)
+            x, y = pose.to_odom(ax, ay)
             probe = Opening(x, y, 0.0, 0.0, 0.0)
             if self._entry is not None and self._behind_entry(x, y):
                 continue  # back out through the doorway it came by (seen or not as an opening)
@@ -1131,25 +1125,6 @@ def view_confirms_held_goal(
     if not abs(match.scale_ratio - 1.0) <= policy.goal_scale_tol:  # NaN fails too
         return False
     return abs(bearing(match, policy)) <= math.radians(policy.goal_bearing_deg)  # NaN fails too
-
-
-def room_to_turn(
-    pts: npt.NDArray[np.float64], spot: tuple[float, float], heading: float, sweep_m: float
-) -> tuple[float, float] | None:
-    """``spot`` (robot frame, on the way out along ``heading``), or the first point back along that
-    way from it, VANTAGE_BACK_STEP_M at a time and no nearer the robot than 1 m, with no echo in
-    ``pts`` within ``sweep_m`` + VANTAGE_TURN_MARGIN_M: a vantage point is for a scan turn in
-    place, and the field guard cuts a turn with an echo inside the field's sweep. (warehouse-4
-    obstacles episode 18 drove to a vantage point 0.6 m from a box, the turn was cut, the robot
-    backed off, turned 30 degrees and went on to the next point: that place was never scanned.)"""
-    c, s = math.cos(heading), math.sin(heading)
-    x, y = spot
-    need = sweep_m + VANTAGE_TURN_MARGIN_M
-    while math.hypot(x, y) >= 1.0:
-        if pts.shape[0] == 0 or float(np.min(np.hypot(pts[:, 0] - x, pts[:, 1] - y))) >= need:
-            return x, y
-        x, y = x - VANTAGE_BACK_STEP_M * c, y - VANTAGE_BACK_STEP_M * s
-    return None
 
 
 def homing_drives_on(away_m: float, there: bool, aside: bool = False) -> bool:

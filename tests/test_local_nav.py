@@ -493,29 +493,3 @@ def test_a_vantage_point_in_a_wide_room_or_beside_one_wall_stays() -> None:
     one_wall = _corridor(0.8, 0.8, 0.0)  # nothing seen on the right
     assert across_centre(one_wall, 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)
     assert across_centre(np.zeros((0, 2)), 6.0, 0.0, 0.0, 0.5, 4.0) == (6.0, 0.0)
-
-
-def test_a_vantage_point_leaves_room_for_the_scan_turn_it_is_for() -> None:
-    """A box 0.6 m beside the way out (warehouse-4 obstacles episode 18): the vantage point steps
-    back along the way until a turn in place there is not cut by the field guard; with no such
-    place at least 1 m out, there is none."""
-    from app.avoidance import field_sweep_radius
-    from app.mission import room_to_turn
-
-    ac = AvoidanceConfig()
-    sweep = field_sweep_radius(ac, FP)
-    room = [(-1.0, -4.0, 9.0, -3.9), (-1.0, 3.9, 9.0, 4.0), (8.9, -4.0, 9.0, 4.0), (-1.1, -4.0, -1.0, 4.0)]
-    box = [(5.0, 0.4, 5.6, 1.0)]  # beside the way along x, 0.4 m from it
-    scan = ray_cast((0.0, 0.0, 0.0), room + box)
-    pts = scan_points(scan, FP, 8.0)
-    spot = room_to_turn(pts, (5.3, 0.0), 0.0, sweep)
-    assert spot is not None and 1.0 <= spot[0] < 5.3 and spot[1] == 0.0
-    turn = Twist(0.0, 0.6)
-    at_spot = ray_cast((spot[0], spot[1], 0.0), room + box)
-    assert field_guard(at_spot, turn, ac, FP) == turn  # the scan turn goes through there ...
-    at_first = ray_cast((5.3, 0.0, 0.0), room + box)
-    assert field_guard(at_first, turn, ac, FP) != turn  # ... and would not have at the first spot
-    assert room_to_turn(pts, (8.0, 0.0), 0.0, sweep) is not None  # the far wall: stepped back too
-    narrow = [(-1.0, -0.6, 9.0, -0.5), (-1.0, 0.5, 9.0, 0.6)]  # a 1 m passage: nowhere to turn
-    walls = scan_points(ray_cast((0.0, 0.0, 0.0), narrow), FP, 8.0)
-    assert room_to_turn(walls, (5.0, 0.0), 0.0, sweep) is None
