@@ -199,6 +199,7 @@ class ControlLoop:
         self._at_goal_est: float | None = None  # when the robot arrived at homing's goal estimate
         self._goal_turn: tuple[float, float, float] | None = None  # (since, yaw then, direction)
         self._settle_off = False  # the last turn to the goal's heading was cut: homing drives on again
+        self._drive_cut = False  # the drive to the goal estimate, within the settle radius, was cut
         self._entry: tuple[float, float] | None = None
         self._entry_yaw = 0.0
         self._transit_reached = False  # the current transit target was reached (by any rule)
@@ -281,6 +282,7 @@ class ControlLoop:
         self._goal_backed = 0.0
         self._at_goal_est = None
         self._settle_off = False
+        self._drive_cut = False
         self._room_backed = 0.0
         pose = self.odometry.pose
         self._entry = (pose.x, pose.y) if came_through else None
@@ -387,6 +389,7 @@ class ControlLoop:
         self._goal_est = None
         self._at_goal_est = None
         self._settle_off = False
+        self._drive_cut = False
         self._goal_turn = None
 
     def _observe_openings(self, pose: OdomPose) -> None:
@@ -793,10 +796,13 @@ class ControlLoop:
             # away from the goal view to drive the last 0.1 m, could not, and turned back, until
             # its time-out 0.2 m from the goal: warehouse-4 obstacles episode 9)
             there = (self._goal_turn is not None or self._at_goal_est is not None) and not self._settle_off
-            off = abs(wrap(math.atan2(goal.y - pose.y, goal.x - pose.x) - pose.yaw))
-            if homing_drives_on(away, there, off > self.exit_search.cfg.turn_in_place_rad):
+            if homing_drives_on(away, there, self._drive_cut):
                 self._goal_turn = None
-                return drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
+                drive = drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
+                if (not homing_drives_on(away, True) and drive.linear == 0.0 and drive.angular != 0.0
+                        and not self._may_turn_in_place(drive)):
+                    self._drive_cut = True  # the last few centimetres begin with a turn that is cut
+                return drive
             yaw = final_goal_yaw(goal, self.homing.latest(self._now, GOAL_FRESH_S), self.homing.cfg.agree_m)
             if abs(wrap(yaw - pose.yaw)) > GOAL_YAW_TOL_RAD:
                 return self._turn_to_goal_yaw(pose, yaw)
@@ -1127,14 +1133,16 @@ def view_confirms_held_goal(
     return abs(bearing(match, policy)) <= math.radians(policy.goal_bearing_deg)  # NaN fails too
 
 
-def homing_drives_on(away_m: float, there: bool, aside: bool = False) -> bool:
+def homing_drives_on(away_m: float, there: bool, cut: bool = False) -> bool:
     """Homing drives on to the goal estimate ``away_m`` off: until GOAL_ARRIVE_M from it, and, once
     ``there`` (turning to its heading or turned), only when it has moved past GOAL_ARRIVE_M +
     GOAL_TURN_DRIFT_M, not for the drift of the turn or a refinement of the estimate. An estimate
-    that close and ``aside`` (beyond the drive's turn-in-place angle) counts as reached too: the
-    drive there would be a turn in place first, and beside a wall that turn was cut again and again
-    while the robot stood 0.14 m from its goal (warehouse-8 dim episode 5)."""
-    if there or aside:
+    that close counts as reached too where the drive there was ``cut``: it began with a turn in
+    place that a wall cut again and again while the robot stood 0.14 m from its goal (warehouse-8
+    dim episode 5). (Taking every estimate that close and aside as reached stopped warehouse-8
+    base episode 5 0.22 m off, where the goal view, its depth out of range, gave no estimate to
+    confirm it, and the held one was refuted as stale.)"""
+    if there or cut:
         return away_m > GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M
     return away_m > GOAL_ARRIVE_M
 

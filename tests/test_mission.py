@@ -220,9 +220,9 @@ def test_at_the_goal_estimate_homing_turns_on_the_spot_and_to_this_frames_headin
     assert not homing_drives_on(GOAL_ARRIVE_M - 0.01, there=False)
     assert not homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M - 0.01, there=True)  # 0.2 m: stays
     assert homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M + 0.05, there=True)  # moved on: drives
-    # 0.15 m off and behind: the drive there would be a turn in place first; turn to the heading
-    assert not homing_drives_on(GOAL_ARRIVE_M + 0.05, there=False, aside=True)
-    assert homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M + 0.05, there=False, aside=True)
+    # 0.15 m off, the drive there cut (its turn in place): reached, turn to the heading instead
+    assert not homing_drives_on(GOAL_ARRIVE_M + 0.05, there=False, cut=True)
+    assert homing_drives_on(GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M + 0.05, there=False, cut=True)
     held = GoalEstimate(10.0, 1.0, 2.0, math.radians(157.0), 60, 0.2)
     fresh = GoalEstimate(10.4, 1.05, 1.95, math.radians(165.0), 80, 0.2)
     assert final_goal_yaw(held, fresh, 0.4) == fresh.yaw
