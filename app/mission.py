@@ -83,14 +83,14 @@ BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its d
 #                    around it); counted over the mission, not the leg: in warehouse-4's obstacle
 #                    episodes the leg's time-out (and the retry that plans the same edge again) came first
 GOAL_ARRIVE_M = 0.1  # homing: drive to the fused goal estimate until this close, then turn to its yaw
-# goal reached: a fresh estimate from the goal view puts it this close (where the robot settles at
-# the estimate, GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M; 0.2 until 2026-12-24: on the warehouse-4 goal
-# views rendered 0.2 m and +-8 deg off their poses it took 124 of 240 and 0.25 takes 200, at 0.4 m
-# 3 of 238, at 0.6-1.3 m none of 620) ...
-GOAL_POS_TOL_M = 0.25
+GOAL_TURN_DRIFT_M = 0.15  # turning to the goal's heading, the robot may drift this much further off
+GOAL_SETTLE_M = GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M  # once there, homing stays within this (0.25 m)
+# goal reached: a fresh estimate from the goal view puts it this close, where the robot settles
+# (0.2 until 2026-12-24: on the warehouse-4 goal views rendered 0.2 m and +-8 deg off their poses
+# it took 124 of 240 and 0.25 takes 200, at 0.4 m 3 of 238, at 0.6-1.3 m none of 620) ...
+GOAL_POS_TOL_M = GOAL_SETTLE_M
 GOAL_YAW_TOL_RAD = math.radians(8.0)  # ... and the heading this close
 GOAL_YAW_AIM_RAD = math.radians(3.0)  # the turn to the goal's heading goes on, proportional, to this
-GOAL_TURN_DRIFT_M = 0.15  # turning to the goal's heading, the robot may drift this much further off
 GOAL_TURN_STALL_S = 3.0  # a turn to the goal's heading that gains under 0.1 rad in this long ...
 #                          is made the other way round instead
 GOAL_FRESH_S = 1.0  # ... made within this long
@@ -280,9 +280,7 @@ class ControlLoop:
         self._looked = []
         self._transit_reached = False
         self._goal_backed = 0.0
-        self._at_goal_est = None
-        self._settle_off = False
-        self._drive_cut = False
+        self._clear_settling()
         self._room_backed = 0.0
         pose = self.odometry.pose
         self._entry = (pose.x, pose.y) if came_through else None
@@ -387,10 +385,14 @@ class ControlLoop:
     def _drop_goal_estimate(self) -> None:
         self.homing.drop()
         self._goal_est = None
+        self._clear_settling()
+        self._goal_turn = None
+
+    def _clear_settling(self) -> None:
+        """Forget the arrival at a goal estimate: when, and whether its drive or fine turn was cut."""
         self._at_goal_est = None
         self._settle_off = False
         self._drive_cut = False
-        self._goal_turn = None
 
     def _observe_openings(self, pose: OdomPose) -> None:
         scan = self.lidar.latest()
@@ -799,7 +801,7 @@ class ControlLoop:
             if homing_drives_on(away, there, self._drive_cut):
                 self._goal_turn = None
                 drive = drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
-                if (not homing_drives_on(away, True) and drive.linear == 0.0 and drive.angular != 0.0
+                if (away <= GOAL_SETTLE_M and drive.linear == 0.0 and drive.angular != 0.0
                         and not self._may_turn_in_place(drive)):
                     self._drive_cut = True  # the last few centimetres begin with a turn that is cut
                 return drive
@@ -1135,16 +1137,14 @@ def view_confirms_held_goal(
 
 def homing_drives_on(away_m: float, there: bool, cut: bool = False) -> bool:
     """Homing drives on to the goal estimate ``away_m`` off: until GOAL_ARRIVE_M from it, and, once
-    ``there`` (turning to its heading or turned), only when it has moved past GOAL_ARRIVE_M +
-    GOAL_TURN_DRIFT_M, not for the drift of the turn or a refinement of the estimate. An estimate
-    that close counts as reached too where the drive there was ``cut``: it began with a turn in
-    place that a wall cut again and again while the robot stood 0.14 m from its goal (warehouse-8
-    dim episode 5). (Taking every estimate that close and aside as reached stopped warehouse-8
-    base episode 5 0.22 m off, where the goal view, its depth out of range, gave no estimate to
-    confirm it, and the held one was refuted as stale.)"""
-    if there or cut:
-        return away_m > GOAL_ARRIVE_M + GOAL_TURN_DRIFT_M
-    return away_m > GOAL_ARRIVE_M
+    ``there`` (turning to its heading or turned), only when it has moved past GOAL_SETTLE_M, not
+    for the drift of the turn or a refinement of the estimate. An estimate that close counts as
+    reached too where the drive there was ``cut``: it began with a turn in place that a wall cut
+    again and again while the robot stood 0.14 m from its goal (warehouse-8 dim episode 5).
+    (Taking every estimate that close and aside as reached stopped warehouse-8 base episode 5
+    0.22 m off, where the goal view, its depth out of range, gave no estimate to confirm it, and
+    the held one was refuted as stale.)"""
+    return away_m > (GOAL_SETTLE_M if there or cut else GOAL_ARRIVE_M)
 
 
 def final_goal_yaw(held: GoalEstimate, fresh: GoalEstimate | None, agree_m: float) -> float:
