@@ -39,6 +39,7 @@ class OpeningConfig:
     wall_check_m: float = 0.6  # the wall beside each jamb is looked at this far from it ...
     jamb_face_m: float = 0.2  # ... leaving out this much next to the jamb (its end face)
     wall_offset_m: float = 0.3  # ... and the other jamb's side this close to its line (median)
+    wall_straight_m: float = 0.06  # ... a wall only if its points lie this close to that line (max)
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,6 +188,12 @@ def _in_line(wall: npt.NDArray[np.float64], other: npt.NDArray[np.float64], cfg:
     c = wall.mean(axis=0)
     _, _, vt = np.linalg.svd(wall - c)
     normal = vt[-1]  # of the best-fit line through the wall's points
+    if float(np.abs((wall - c) @ normal).max()) > cfg.wall_straight_m:
+        # a box's corner, not a wall: the line fitted across its two faces runs diagonally and
+        # can pass anything (warehouse-8 obstacles episode 12: a box's corner and the aisle's far
+        # wall, 2 m apart, proposed an "exit" whose approach point lay against that wall, and the
+        # robot stood there 20 s in each of two legs)
+        return False
     return float(np.median(np.abs((other - c) @ normal))) <= cfg.wall_offset_m
 
 

@@ -112,6 +112,26 @@ def test_a_gap_between_furniture_is_no_doorway_and_the_doorway_beyond_it_is() ->
     assert [(round(o.x, 1), round(o.y, 1), round(o.width, 1)) for o in found] == [(0.0, 3.0, 1.2)]
 
 
+@pytest.mark.parametrize(
+    "pose",
+    [(11.86, 7.48, math.radians(-15.0)), (11.6, 7.6, math.radians(45.0)), (11.6, 7.6, math.radians(-45.0))],
+)
+def test_a_box_corner_is_no_jamb_and_the_doorway_it_hid_is_found(pose: tuple[float, float, float]) -> None:
+    # warehouse-8 obstacles' aisle (3 m wide): a 0.6 m box 0.5 m from the south wall, a 1.4 m
+    # doorway in the north wall 1 m past it. The box's corner and the north wall beyond it bound a
+    # 2.2 m gap with the aisle seen through; the line fitted across the box's two faces ran
+    # diagonally through the far jamb, the gap was proposed, and the doorway was not.
+    aisle = [(0.0, 5.9, 24.0, 6.0), (0.0, 9.0, 15.3, 9.1), (16.7, 9.0, 24.0, 9.1), (13.7, 6.5, 14.3, 7.1),
+             (0.0, 6.0, 0.1, 9.0), (24.0, 6.0, 24.1, 9.0), (0.0, 12.0, 24.0, 12.1)]
+    found = find_openings(ray_cast(pose, aisle), OdomPose(*pose), FP.scanner_x_m)
+    assert [(round(o.x, 1), round(o.y)) for o in found] == [(16.0, 9)]
+    assert found[0].width == pytest.approx(1.4, abs=0.1)
+    # (the same scan, judged without the straightness of the wall beside a jamb: the phantom)
+    loose = find_openings(ray_cast(pose, aisle), OdomPose(*pose), FP.scanner_x_m,
+                          OpeningConfig(wall_straight_m=1e9))
+    assert [(round(o.x), round(o.y), round(o.width)) for o in loose] == [(15, 8, 2)]
+
+
 @pytest.mark.parametrize("pose", [(3.0, 2.6, 0.0), (4.0, 1.2, 0.6), (2.5, 4.0, -0.5)])
 def test_the_gap_beside_a_box_standing_in_a_doorway_is_an_opening(pose: tuple[float, float, float]) -> None:
     # warehouse-4 "obstacles": a 0.4 m box in the doorway, 5 cm from one jamb, leaves a 0.8 m gap
