@@ -297,6 +297,13 @@ def _clearance(
     return dist
 
 
+def field_sweep_radius(cfg: AvoidanceConfig, footprint: FootprintConfig) -> float:
+    """How far from the axle a full turn in place sweeps the protective field (grown by
+    ``field_margin_m``): its far corners. An echo nearer than this cuts such a turn (field_guard)."""
+    x1 = footprint.scanner_x_m + cfg.field_front_m + cfg.field_margin_m
+    return math.hypot(x1, cfg.field_half_width_m + cfg.field_margin_m)
+
+
 def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: FootprintConfig) -> Twist:
     """``twist``, or a slower one (half, then none), whose next ``guard_horizon_s`` brings no echo
     into the scanner's protective field grown by ``field_margin_m``.
@@ -307,9 +314,7 @@ def field_guard(scan: Scan, twist: Twist, cfg: AvoidanceConfig, footprint: Footp
     """
     if twist.linear == 0.0 and twist.angular == 0.0:
         return twist
-    x1 = footprint.scanner_x_m + cfg.field_front_m + cfg.field_margin_m
-    half = cfg.field_half_width_m + cfg.field_margin_m
-    reach = math.hypot(x1, half) + abs(twist.linear) * cfg.guard_horizon_s + 0.1
+    reach = field_sweep_radius(cfg, footprint) + abs(twist.linear) * cfg.guard_horizon_s + 0.1
     pts = _fresh_points(scan, footprint, reach)
     scales = np.array([1.0, 0.5])
     clear = _field_clear(pts, twist.linear * scales, twist.angular * scales, cfg, footprint)

@@ -316,7 +316,6 @@ def _plots(results: list[EpisodeResult], world: str, out: Path) -> list[Path]:
     from hal.sim.world import load_world
 
     paths = []
-    w = load_world(world)
     colours = {**STATE_COLOURS, **BASELINE_STATE_COLOURS}
     for method, variant in dict.fromkeys((r.episode.method, r.episode.variant) for r in results):
         # roomnav's plots keep their names (reports link them); other methods' carry the method
@@ -324,6 +323,8 @@ def _plots(results: list[EpisodeResult], world: str, out: Path) -> list[Path]:
         title = f"roomnav eval missions: {world} / {variant}"
         if method != "roomnav":
             title += f" / {method}"
+        # the variant's own scene: its boxes are what the trajectories go round
+        w = load_world(world, None if variant == "base" else variant)
         image = plan_image(w, title=title)
         px = world_to_pixels(w)
         draw = ImageDraw.Draw(image)

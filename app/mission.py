@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from app.avoidance import avoid, corridor_free, field_guard, nudge_through, scan_points
+from app.avoidance import avoid, corridor_free, field_guard, field_sweep_radius, nudge_through, scan_points
 from app.config import AvoidanceConfig, Config, FootprintConfig, PolicyConfig
 from app.door_plan import DoorPath, DoorPlanConfig, Echoes, Passage, plan_through
 from app.goal import Goal
@@ -60,6 +60,8 @@ TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while 
 VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a search vantage point is
 #                      given up after two rounds of that recovery (10 s)
 MAKE_ROOM_M = 0.3  # a turn in place the field refuses: back off at most this far to make room for it
+DOORWAY_CLEAR_M = 1.0  # just through a doorway, a turn in place waits until the robot is this far in ...
+DOORWAY_CLEAR_M_S = 0.15  # ... or clear of the jambs, driving on at this speed (_clear_of_doorway)
 PLAN_EVERY_S = 0.5  # the local plan is renewed this often (9 ms on this machine's core) ...
 PLAN_NEAR_M = 0.5  # ... and not used for the last this of the way (the point is in plain view)
 RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
@@ -709,6 +711,7 @@ class ControlLoop:
         scan = self.lidar.latest()
         if scan is None:
             return desired
+        desired = self._clear_of_doorway(scan, desired)
         twist = desired
         # Entering a doorway lined up on its axis, the dynamic window would rather stand (every
         # rollout passes the jambs closer than clearance_good_m); the field guard and the interlock
@@ -743,6 +746,19 @@ class ControlLoop:
         if twist == guarded:
             return twist
         return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+
+    def _clear_of_doorway(self, scan: Scan, desired: Twist) -> Twist:
+        """See clear_of_doorway: only just through a doorway (the room began there), not passing one."""
+        if self._entry is None or self._passing is not None:
+            return desired
+        pose = self.odometry.pose
+        return clear_of_doorway(
+            desired,
+            math.hypot(pose.x - self._entry[0], pose.y - self._entry[1]),
+            np.concatenate((self.rear.points(pose), self._near_echoes(scan))),
+            field_sweep_radius(self.cfg.policy.avoidance, self.cfg.safety.footprint),
+            lambda t: field_guard(scan, t, self.cfg.policy.avoidance, self.cfg.safety.footprint) == t,
+        )
 
     def _arc_for_turn(self, scan: Scan, twist: Twist) -> Twist:
         """The interlock lets no turn in place through: the turn as an arc (see arc_for_turn)."""
@@ -1024,6 +1040,30 @@ class ControlLoop:
                 return turns[1]  # both turns swing the field onto something: the other way, as before
             return Twist()  # a turn either way would touch: stand (the leg's time-out takes over)
         return twist
+
+
+def clear_of_doorway(
+    desired: Twist, from_entry_m: float, points: npt.NDArray[np.float64], sweep_m: float,
+    ahead_clear: Callable[[Twist], bool],
+) -> Twist:
+    """The twist for a cycle just through a doorway (``from_entry_m`` from where the room began):
+    a turn in place ``desired`` while an echo (``points``, axle frame: the scan's and the remembered
+    rear's) lies within the protective field's sweep ``sweep_m`` drives on into the room first,
+    straight ahead, where ``ahead_clear`` lets it, until DOORWAY_CLEAR_M from the entry or clear.
+
+    A reached rule fires as the axle passes the doorway's plane, and the search turn that followed
+    swung the field onto the wall the robot had just come through: cut there, its back-off blocked
+    by the box beside the jamb, the robot stood in warehouse-8 obstacles' storage doorway, 0.37 m
+    past the wall, from 72 s to its time-out (episode 5)."""
+    turn = desired.linear == 0.0 and desired.angular != 0.0
+    if not turn or from_entry_m >= DOORWAY_CLEAR_M:
+        return desired
+    if points.shape[0] == 0 or not (np.hypot(points[:, 0], points[:, 1]) < sweep_m).any():
+        return desired  # room for the whole turn
+    ahead = Twist(DOORWAY_CLEAR_M_S, 0.0)
+    if not ahead_clear(ahead):
+        return desired  # no way on either: the turn, cut or not, and the stuck recovery as before
+    return ahead
 
 
 def make_room(

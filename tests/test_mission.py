@@ -15,9 +15,11 @@ import pytest
 
 from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_image_for
 from app.mission import (
+    DOORWAY_CLEAR_M,
     GOAL_REFUTE_S,
     GOAL_STALE_S,
     GOAL_TURN_STALL_S,
+    clear_of_doorway,
     goal_estimate_verdict,
     goal_turn,
     run_sim_mission,
@@ -162,6 +164,25 @@ def test_a_goal_view_seen_too_large_is_backed_away_from_then_closed_in_on() -> N
         cycles += 1
     assert abs(cycles - GOAL_BACK_M / step) <= 1 and backed >= GOAL_BACK_M  # (float sums)
     assert goal_back_off(0.0, step, back, lambda: False) == (None, 0.0)  # nothing blind into the rear
+
+
+def test_just_through_a_doorway_a_turn_in_place_waits_until_the_robot_is_clear_of_the_jambs() -> None:
+    import numpy as np
+
+    turn, sweep = Twist(0.0, 0.4), 0.94
+    # 0.37 m past the wall: the jambs behind, beside the rear corners (remembered: the scanner
+    # cannot see them), and open floor ahead
+    jambs = np.array([[-0.37, 0.42], [-0.37, -0.48], [-0.45, 0.42]])
+    ahead = clear_of_doorway(turn, 0.4, jambs, sweep, lambda t: True)
+    assert ahead.linear > 0.0 and ahead.angular == 0.0
+    # clear of them (nothing within the sweep), far enough in, or no way on: the turn as it was
+    assert clear_of_doorway(turn, 0.8, jambs - [0.7, 0.0], sweep, lambda t: True) == turn
+    assert clear_of_doorway(turn, DOORWAY_CLEAR_M, jambs, sweep, lambda t: True) == turn
+    assert clear_of_doorway(turn, 0.4, jambs, sweep, lambda t: False) == turn
+    assert clear_of_doorway(turn, 0.4, np.empty((0, 2)), sweep, lambda t: True) == turn
+    # only a turn in place waits: driving is the door pass's and avoidance's business
+    drive = Twist(0.3, 0.1)
+    assert clear_of_doorway(drive, 0.4, jambs, sweep, lambda t: True) == drive
 
 
 def test_a_turn_to_the_goal_heading_that_stalls_is_made_the_long_way_round() -> None:
