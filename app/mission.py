@@ -203,7 +203,7 @@ class ControlLoop:
         self._settle_off = False  # the last turn to the goal's heading was cut: homing drives on again
         self._drive_cut = False  # the drive to the goal estimate, within the settle radius, was cut
         self._entry: tuple[float, float] | None = None
-        self._entry_yaw = 0.0
+        self._entry_plane = (0.0, 0.0, 0.0)  # a point of the entry doorway's plane and the way in
         self._transit_reached = False  # the current transit target was reached (by any rule)
         # The opening the last reached transit was passed through, and the room it led out of; when
         # the navigator sends the robot out of that room again, it was no exit (a gap between
@@ -253,8 +253,8 @@ class ControlLoop:
     def _reset_policy(self, target: Target, now: float) -> None:
         # through a doorway by any of the reached rules (door passed, the paper's, RoomNet's)
         came_through = self._target_kind == "transit" and self._transit_reached
+        o = self._passing.opening if self._passing is not None else None
         if came_through:  # each crossing replaces the last: only the latest can be a false one
-            o = self._passing.opening if self._passing is not None else None
             self._last_pass = (o.x, o.y, self._target_src) if o is not None and self._target_src else None
         self._remember_false_exit(target)
         # the same exit again from the same room (lost, init_rotate, the same plan): the search goes
@@ -286,7 +286,14 @@ class ControlLoop:
         self._room_backed = 0.0
         pose = self.odometry.pose
         self._entry = (pose.x, pose.y) if came_through else None
-        self._entry_yaw = pose.yaw  # the way into the room: the room lies ahead of the doorway
+        # The room lies ahead of the doorway it was entered by: its own plane, where the pass knew
+        # the opening. A reached rule fires up to a metre past it, and a plane drawn there cut a
+        # corridor entered from the side along its middle line (warehouse-8 obstacles episode 4: the
+        # aisle entered from dock-a, reached 1.1 m past the doorway; every vantage point, moved to
+        # the aisle's middle line, lay "behind" the entry, and each search round ended after one
+        # scan turn, 600 s at the aisle's west end).
+        self._entry_plane = (o.x, o.y, o.facing_yaw) if came_through and o is not None else (
+            pose.x, pose.y, pose.yaw)
 
     def _remember_false_exit(self, target: Target) -> None:
         """Sent out of the room the last pass led out of (the navigator replanned from it): that
@@ -363,8 +370,8 @@ class ControlLoop:
         its plane, or past it): the way back out, even when the scan never saw that doorway as an
         opening (the robot stood in it when the room began)."""
         assert self._entry is not None
-        ex, ey = self._entry
-        ahead = (x - ex) * math.cos(self._entry_yaw) + (y - ey) * math.sin(self._entry_yaw)
+        ex, ey, yaw = self._entry_plane
+        ahead = (x - ex) * math.cos(yaw) + (y - ey) * math.sin(yaw)
         return ahead < ENTRY_BEHIND_M
 
     def _arrived(self, target: Target, estimate: RoomEstimate | None) -> bool:
