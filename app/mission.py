@@ -755,13 +755,18 @@ class ControlLoop:
         return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
 
     def _clear_of_doorway(self, scan: Scan, desired: Twist) -> Twist:
-        """See clear_of_doorway: only just through a doorway (the room began there), not passing one."""
-        if self._entry is None or self._passing is not None:
+        """See clear_of_doorway: only just through a doorway (the room began there), not passing one.
+        (The echoes are gathered only for a turn in place near the entry, not on every tick.)"""
+        turn = desired.linear == 0.0 and desired.angular != 0.0
+        if not turn or self._entry is None or self._passing is not None:
             return desired
         pose = self.odometry.pose
+        from_entry_m = math.hypot(pose.x - self._entry[0], pose.y - self._entry[1])
+        if from_entry_m >= DOORWAY_CLEAR_M:
+            return desired
         return clear_of_doorway(
             desired,
-            math.hypot(pose.x - self._entry[0], pose.y - self._entry[1]),
+            from_entry_m,
             np.concatenate((self.rear.points(pose), self._near_echoes(scan))),
             field_sweep_radius(self.cfg.policy.avoidance, self.cfg.safety.footprint),
             lambda t: field_guard(scan, t, self.cfg.policy.avoidance, self.cfg.safety.footprint) == t,
