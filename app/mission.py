@@ -755,19 +755,14 @@ class ControlLoop:
         return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
 
     def _clear_of_doorway(self, scan: Scan, desired: Twist) -> Twist:
-        """See clear_of_doorway: only just through a doorway (the room began there), not passing one.
-        (The echoes are gathered only for a turn in place near the entry, not on every tick.)"""
-        turn = desired.linear == 0.0 and desired.angular != 0.0
-        if not turn or self._entry is None or self._passing is not None:
+        """See clear_of_doorway: only just through a doorway (the room began there), not passing one."""
+        if self._entry is None or self._passing is not None:
             return desired
         pose = self.odometry.pose
-        from_entry_m = math.hypot(pose.x - self._entry[0], pose.y - self._entry[1])
-        if from_entry_m >= DOORWAY_CLEAR_M:
-            return desired
         return clear_of_doorway(
             desired,
-            from_entry_m,
-            np.concatenate((self.rear.points(pose), self._near_echoes(scan))),
+            math.hypot(pose.x - self._entry[0], pose.y - self._entry[1]),
+            lambda: np.concatenate((self.rear.points(pose), self._near_echoes(scan))),
             field_sweep_radius(self.cfg.policy.avoidance, self.cfg.safety.footprint),
             lambda t: field_guard(scan, t, self.cfg.policy.avoidance, self.cfg.safety.footprint) == t,
         )
@@ -1055,13 +1050,14 @@ class ControlLoop:
 
 
 def clear_of_doorway(
-    desired: Twist, from_entry_m: float, points: npt.NDArray[np.float64], sweep_m: float,
+    desired: Twist, from_entry_m: float, echoes: Callable[[], npt.NDArray[np.float64]], sweep_m: float,
     ahead_clear: Callable[[Twist], bool],
 ) -> Twist:
     """The twist for a cycle just through a doorway (``from_entry_m`` from where the room began):
-    a turn in place ``desired`` while an echo (``points``, axle frame: the scan's and the remembered
-    rear's) lies within the protective field's sweep ``sweep_m`` drives on into the room first,
-    straight ahead, where ``ahead_clear`` lets it, until DOORWAY_CLEAR_M from the entry or clear.
+    a turn in place ``desired`` while an echo (``echoes()``, axle frame: the scan's and the
+    remembered rear's, gathered only for such a turn, not on every tick) lies within the
+    protective field's sweep ``sweep_m`` drives on into the room first, straight ahead, where
+    ``ahead_clear`` lets it, until DOORWAY_CLEAR_M from the entry or clear.
 
     A reached rule fires as the axle passes the doorway's plane, and the search turn that followed
     swung the field onto the wall the robot had just come through: cut there, its back-off blocked
@@ -1070,6 +1066,7 @@ def clear_of_doorway(
     turn = desired.linear == 0.0 and desired.angular != 0.0
     if not turn or from_entry_m >= DOORWAY_CLEAR_M:
         return desired
+    points = echoes()
     if points.shape[0] == 0 or not (np.hypot(points[:, 0], points[:, 1]) < sweep_m).any():
         return desired  # room for the whole turn
     ahead = Twist(DOORWAY_CLEAR_M_S, 0.0)

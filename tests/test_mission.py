@@ -173,16 +173,16 @@ def test_just_through_a_doorway_a_turn_in_place_waits_until_the_robot_is_clear_o
     # 0.37 m past the wall: the jambs behind, beside the rear corners (remembered: the scanner
     # cannot see them), and open floor ahead
     jambs = np.array([[-0.37, 0.42], [-0.37, -0.48], [-0.45, 0.42]])
-    ahead = clear_of_doorway(turn, 0.4, jambs, sweep, lambda t: True)
+    ahead = clear_of_doorway(turn, 0.4, lambda: jambs, sweep, lambda t: True)
     assert ahead.linear > 0.0 and ahead.angular == 0.0
     # clear of them (nothing within the sweep), far enough in, or no way on: the turn as it was
-    assert clear_of_doorway(turn, 0.8, jambs - [0.7, 0.0], sweep, lambda t: True) == turn
-    assert clear_of_doorway(turn, DOORWAY_CLEAR_M, jambs, sweep, lambda t: True) == turn
-    assert clear_of_doorway(turn, 0.4, jambs, sweep, lambda t: False) == turn
-    assert clear_of_doorway(turn, 0.4, np.empty((0, 2)), sweep, lambda t: True) == turn
+    assert clear_of_doorway(turn, 0.8, lambda: jambs - [0.7, 0.0], sweep, lambda t: True) == turn
+    assert clear_of_doorway(turn, DOORWAY_CLEAR_M, lambda: jambs, sweep, lambda t: True) == turn
+    assert clear_of_doorway(turn, 0.4, lambda: jambs, sweep, lambda t: False) == turn
+    assert clear_of_doorway(turn, 0.4, lambda: np.empty((0, 2)), sweep, lambda t: True) == turn
     # only a turn in place waits: driving is the door pass's and avoidance's business
     drive = Twist(0.3, 0.1)
-    assert clear_of_doorway(drive, 0.4, jambs, sweep, lambda t: True) == drive
+    assert clear_of_doorway(drive, 0.4, lambda: jambs, sweep, lambda t: True) == drive
 
 
 def test_a_turn_to_the_goal_heading_that_stalls_is_made_the_long_way_round() -> None:
