@@ -44,6 +44,8 @@ class HomingConfig:
     keep: int = 10  # at most this many recent estimates are kept: the nearest, most accurate vote
     refute_m: float = 0.3  # estimates this close to a place the goal view refuted are dropped
     hold_m: float = 1.0  # the goal once fused: only estimates this close to it refine it
+    planar_ratio: float = 0.1  # inliers this flat (off-plane / in-plane spread) have two PnP solutions
+    flip_rms_ratio: float = 1.5  # ... and the better must fit this much better than its flip, or none
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +63,56 @@ class GoalEstimate:
 def _k(intr: Intrinsics, size: tuple[int, int]) -> FloatArray:
     sx, sy = size[0] / intr.width, size[1] / intr.height
     return np.array([[intr.fx * sx, 0, intr.ppx * sx], [0, intr.fy * sy, intr.ppy * sy], [0, 0, 1.0]])
+
+
+def _is_planar(pts: FloatArray, cfg: HomingConfig) -> bool:
+    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    return bool(sv[2] < cfg.planar_ratio * sv[1])
+
+
+def _planar_pose(
+    pts: FloatArray, goal_px: FloatArray, k: FloatArray, cfg: HomingConfig
+) -> tuple[FloatArray, FloatArray] | None:
+    """The goal camera's (R, t) from inliers on one plane (a wall, a poster), or None where the
+    pose is ambiguous.
+
+    Points on a plane seen in one picture fit two camera poses, mirrored about the plane's normal
+    (the view from 15 degrees left of square looks almost like the one from 15 degrees right).
+    EPnP returns either: warehouse-8 covered episode 6 got the true goal and its mirror 1.7 m away
+    in turns, frame by frame from one pose, and stopped at the mirror. IPPE gives both solutions
+    with their fit; the better is kept where it fits clearly better, else the frame gives none
+    (a far wall's flips fit alike: warehouse-4's packing room, estimates strewn over 5 m).
+    """
+    centre = pts.mean(axis=0)
+    _, _, axes = np.linalg.svd(pts - centre)
+    if np.linalg.det(axes) < 0:
+        axes[2] *= -1  # a rotation, not a reflection
+    on_plane = (pts - centre) @ axes.T
+    on_plane[:, 2] = 0.0
+    n, rvecs, tvecs, rms = cv2.solvePnPGeneric(on_plane, goal_px.astype(np.float64), k, None,
+                                               flags=cv2.SOLVEPNP_IPPE)
+    if n < 1:
+        return None
+    err = np.asarray(rms, dtype=np.float64).ravel()
+    order = np.argsort(err)
+    if n >= 2 and err[order[1]] < cfg.flip_rms_ratio * max(err[order[0]], 1e-9):
+        return None
+    best = int(order[0])
+    rot_plane, _ = cv2.Rodrigues(rvecs[best])
+    # goal <- plane <- query: p_plane = axes @ (p - centre)
+    rot = rot_plane @ axes
+    return rot, rot_plane @ (-axes @ centre) + np.asarray(tvecs[best], dtype=np.float64).ravel()
+
+
+def _support(
+    pts: FloatArray, goal_px: FloatArray, rot: FloatArray, t: FloatArray, k: FloatArray, px: float
+) -> npt.NDArray[np.intp]:
+    """Indices of the points that ``(rot, t)`` projects within ``px`` of their goal pixels."""
+    cam = pts @ rot.T + t
+    front = cam[:, 2] > 1e-6
+    proj = cam @ k.T
+    uv = proj[:, :2] / np.where(front, proj[:, 2], 1.0)[:, None]
+    return np.flatnonzero(front & (np.linalg.norm(uv - goal_px, axis=1) < px)).astype(np.intp)
 
 
 def relative_goal_pose(
@@ -107,6 +159,14 @@ def relative_goal_pose(
     rot, _ = cv2.Rodrigues(rvec)
     t = np.asarray(tvec, dtype=np.float64).ravel()
     idx = np.asarray(inliers, dtype=np.intp).ravel()
+    if _is_planar(x3[idx], cfg):
+        flat = _planar_pose(x3[idx], goal_px[ok][idx], _k(goal_intr, size), cfg)
+        if flat is None:
+            return None  # the two solutions fit about as well: which side the goal is on is a guess
+        rot, t = flat
+        idx = _support(x3, goal_px[ok], rot, t, _k(goal_intr, size), cfg.reprojection_px)
+        if len(idx) < cfg.min_inliers:
+            return None
     pts = x3[idx]
     in_goal = pts @ rot.T + t  # the inlier points in the goal camera's frame
     if (in_goal[:, 2] <= cfg.min_depth_m).any():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -337,7 +338,7 @@ def test_goal_homing_finds_where_the_goal_picture_was_taken_from_depth() -> None
     matcher, cfg = FeatureMatcher(), HomingConfig()
     with Simulator("warehouse-4") as sim:
         g = matcher.describe(sim.render_at(goal).color)
-        for q in (Pose2D(12.2, 8.4, 1.75), Pose2D(12.9, 8.6, 1.3)):
+        for q in (Pose2D(12.2, 8.4, 1.75), Pose2D(12.3, 8.9, 1.7)):
             frame = sim.render_at(q, depth=True)
             assert frame.depth is not None
             qp, gp = matcher.ratio_pairs(matcher.describe(frame.color), g)
@@ -347,6 +348,63 @@ def test_goal_homing_finds_where_the_goal_picture_was_taken_from_depth() -> None
             x, y = OdomPose(q.x, q.y, q.yaw).to_odom(rel[0], rel[1])
             assert math.hypot(x - goal.x, y - goal.y) < 0.2
             assert abs(wrap(q.yaw + rel[2] - goal.yaw)) < math.radians(5)
+        # From the right, 29 inliers on one small flat patch: the pose and its mirror fit within 14 %
+        # (EPnP happened to pick the right one here), so this frame gives no estimate.
+        assert _goal_estimate(sim, sim.render_at(goal).color, Pose2D(12.9, 8.6, 1.3), cfg) is None
+
+
+def _goal_estimate(
+    sim: Any, goal_image: Any, at: Any, cfg: HomingConfig
+) -> tuple[float, float, float] | None:
+    """Where homing puts the goal (world x, y, yaw), seen from ``at``; None for no estimate."""
+    matcher = FeatureMatcher()
+    frame = sim.render_at(at, depth=True)
+    qp, gp = matcher.ratio_pairs(matcher.describe(frame.color), matcher.describe(goal_image))
+    rel = relative_goal_pose(qp, gp, frame.depth, frame.intrinsics, frame.intrinsics, matcher.size, cfg)
+    if rel is None:
+        return None
+    x, y = OdomPose(at.x, at.y, at.yaw).to_odom(rel[0], rel[1])
+    return x, y, at.yaw + rel[2]
+
+
+def test_a_goal_on_a_wall_is_not_placed_at_its_mirror_image() -> None:
+    # warehouse-8 covered episode 6: the goal picture looks at the yard's checkered east wall from
+    # 13 degrees left of square. From where the robot stopped, EPnP put the goal there (the mirror,
+    # 1.7 m north, 15 degrees right of square): points on one plane fit both. IPPE gives both
+    # solutions and the true one fits clearly better.
+    from hal.sim.geometry import Pose2D
+    from hal.sim.simulator import Simulator
+
+    goal = Pose2D(26.27997, 7.62979, 0.23017)  # the episode's picture
+    stop = Pose2D(26.16104, 9.34266, -0.33226)  # where it stopped
+    flat_cfg = HomingConfig(planar_ratio=0.0)  # the disambiguation off: EPnP's answer as it was
+    with Simulator("warehouse-8", variant="covered") as sim:
+        image = sim.render_at(goal).color
+        mirror = _goal_estimate(sim, image, stop, flat_cfg)
+        est = _goal_estimate(sim, image, stop, HomingConfig())
+    assert mirror is not None and math.hypot(mirror[0] - goal.x, mirror[1] - goal.y) > 1.0
+    assert est is not None
+    assert math.hypot(est[0] - goal.x, est[1] - goal.y) < 0.2
+    assert abs(wrap(est[2] - goal.yaw)) < math.radians(5)
+
+
+def test_a_far_wall_whose_two_solutions_fit_alike_gives_no_estimate() -> None:
+    # warehouse-4 covered episode 0: the goal picture looks 9 m down the packing room at its far
+    # wall. From 1.3 m beside the goal the inliers all lie on that wall, both IPPE solutions fit to
+    # within 15 %, and EPnP's pick was 4 m off; such a frame now gives no estimate.
+    from hal.sim.geometry import Pose2D
+    from hal.sim.simulator import Simulator
+
+    goal = Pose2D(6.97165, 11.08987, 0.25548)  # the episode's picture
+    at = Pose2D(7.7, 10.25, math.radians(21.0))
+    with Simulator("warehouse-4", variant="covered") as sim:
+        image = sim.render_at(goal).color
+        before = _goal_estimate(sim, image, at, HomingConfig(planar_ratio=0.0))
+        now = _goal_estimate(sim, image, at, HomingConfig())
+        at_goal = _goal_estimate(sim, image, goal, HomingConfig())  # not flat there: the racks beside
+    assert before is not None and math.hypot(before[0] - goal.x, before[1] - goal.y) > 1.0
+    assert now is None
+    assert at_goal is not None and math.hypot(at_goal[0] - goal.x, at_goal[1] - goal.y) < 0.1
 
 
 def test_the_view_confirms_a_held_goal_only_as_large_as_in_the_picture_and_ahead() -> None:
