@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -24,7 +23,7 @@ import numpy.typing as npt
 from app.odometry import OdomPose, wrap
 from hal.types import Intrinsics
 
-__all__ = ["GoalEstimate", "GoalHoming", "HomingConfig", "RelativeGoal", "relative_goal_pose"]
+__all__ = ["GoalEstimate", "GoalHoming", "HomingConfig", "relative_goal_pose"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -45,8 +44,6 @@ class HomingConfig:
     keep: int = 10  # at most this many recent estimates are kept: the nearest, most accurate vote
     refute_m: float = 0.3  # estimates this close to a place the goal view refuted are dropped
     hold_m: float = 1.0  # the goal once fused: only estimates this close to it refine it
-    planar_ratio: float = 0.1  # inliers this flat (off-plane / in-plane spread) have two PnP solutions
-    flip_rms_ratio: float = 1.5  # ... the better kept if it fits this much better than its flip
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,75 +56,11 @@ class GoalEstimate:
     yaw: float
     inliers: int
     range_m: float  # how far the goal was from the robot when estimated
-    ambiguous: bool = False  # from points on one plane whose mirrored pose fits as well (see RelativeGoal)
-
-
-class RelativeGoal(NamedTuple):
-    """The goal axle pose in the robot frame (x ahead, y left) from one frame."""
-
-    dx: float
-    dy: float
-    dyaw: float
-    inliers: int
-    # The inliers lie on one plane and its mirrored pose fits about as well: it may be that one. Such
-    # an estimate may lead the robot on, but not stop it (``app.mission``: the stop rule).
-    ambiguous: bool = False
 
 
 def _k(intr: Intrinsics, size: tuple[int, int]) -> FloatArray:
     sx, sy = size[0] / intr.width, size[1] / intr.height
     return np.array([[intr.fx * sx, 0, intr.ppx * sx], [0, intr.fy * sy, intr.ppy * sy], [0, 0, 1.0]])
-
-
-def _is_planar(pts: FloatArray, cfg: HomingConfig) -> bool:
-    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
-    return bool(sv[2] < cfg.planar_ratio * sv[1])
-
-
-def _planar_pose(
-    pts: FloatArray, goal_px: FloatArray, k: FloatArray, cfg: HomingConfig
-) -> tuple[FloatArray, FloatArray] | None:
-    """The goal camera's (R, t) from inliers on one plane (a wall, a poster), or None where its
-    mirror fits about as well.
-
-    Points on a plane seen in one picture fit two camera poses, mirrored about the plane's normal
-    (the view from 15 degrees left of square looks almost like the one from 15 degrees right).
-    EPnP returns either: warehouse-8 covered episode 6 got the true goal and its mirror 1.7 m away
-    in turns, frame by frame from one pose, and stopped at the mirror. IPPE gives both solutions
-    with their fit; the better is kept where it fits clearly better. A far wall's flips fit alike
-    (warehouse-4's packing room: EPnP's picks strewn over 5 m); refusing those frames left the
-    robot no estimate to approach a far goal view by, so they stay, marked ambiguous.
-    """
-    centre = pts.mean(axis=0)
-    _, _, axes = np.linalg.svd(pts - centre)
-    if np.linalg.det(axes) < 0:
-        axes[2] *= -1  # a rotation, not a reflection
-    on_plane = (pts - centre) @ axes.T
-    on_plane[:, 2] = 0.0
-    n, rvecs, tvecs, rms = cv2.solvePnPGeneric(on_plane, goal_px.astype(np.float64), k, None,
-                                               flags=cv2.SOLVEPNP_IPPE)
-    if n < 1:
-        return None
-    err = np.asarray(rms, dtype=np.float64).ravel()
-    order = np.argsort(err)
-    if n >= 2 and err[order[1]] < cfg.flip_rms_ratio * max(err[order[0]], 1e-9):
-        return None
-    best = int(order[0])
-    rot_plane, _ = cv2.Rodrigues(rvecs[best])
-    # goal <- plane <- query: p_plane = axes @ (p - centre)
-    rot = rot_plane @ axes
-    return rot, rot_plane @ (-axes @ centre) + np.asarray(tvecs[best], dtype=np.float64).ravel()
-
-
-def _support(
-    pts: FloatArray, goal_px: FloatArray, rot: FloatArray, t: FloatArray, k: FloatArray, px: float
-) -> npt.NDArray[np.intp]:
-    """Indices of the points that ``(rot, t)`` projects within ``px`` of their goal pixels."""
-    cam = pts @ rot.T + t
-    front = cam[:, 2] > 1e-6
-    proj = cam @ k.T
-    uv = proj[:, :2] / np.where(front, proj[:, 2], 1.0)[:, None]
-    return np.flatnonzero(front & (np.linalg.norm(uv - goal_px, axis=1) < px)).astype(np.intp)
 
 
 def relative_goal_pose(
@@ -138,8 +71,8 @@ def relative_goal_pose(
     goal_intr: Intrinsics,
     size: tuple[int, int],
     cfg: HomingConfig,
-) -> RelativeGoal | None:
-    """Where the goal picture was taken, relative to the robot, or None.
+) -> tuple[float, float, float, int] | None:
+    """(dx, dy, dyaw, inliers) of the goal axle pose in the robot frame (x ahead, y left), or None.
 
     ``query_px`` / ``goal_px`` are matched pixels at the matcher's working ``size``; ``depth`` is
     the query frame's aligned depth (metres, 0 = none) at its own resolution.
@@ -174,16 +107,6 @@ def relative_goal_pose(
     rot, _ = cv2.Rodrigues(rvec)
     t = np.asarray(tvec, dtype=np.float64).ravel()
     idx = np.asarray(inliers, dtype=np.intp).ravel()
-    ambiguous = False
-    if _is_planar(x3[idx], cfg):
-        flat = _planar_pose(x3[idx], goal_px[ok][idx], _k(goal_intr, size), cfg)
-        if flat is None:
-            ambiguous = True  # EPnP's pick stands, but which side of the plane the goal is on is a guess
-        else:
-            rot, t = flat
-            idx = _support(x3, goal_px[ok], rot, t, _k(goal_intr, size), cfg.reprojection_px)
-            if len(idx) < cfg.min_inliers:
-                return None
     pts = x3[idx]
     in_goal = pts @ rot.T + t  # the inlier points in the goal camera's frame
     if (in_goal[:, 2] <= cfg.min_depth_m).any():
@@ -204,8 +127,7 @@ def relative_goal_pose(
     # camera frame: x right, y down, z ahead -> robot frame: x ahead, y left
     dyaw = math.atan2(-axis[0], axis[2])
     cam_x, cam_y = cfg.camera_x_m + centre[2], -centre[0]
-    dx, dy = cam_x - cfg.camera_x_m * math.cos(dyaw), cam_y - cfg.camera_x_m * math.sin(dyaw)
-    return RelativeGoal(dx, dy, dyaw, len(idx), ambiguous)
+    return cam_x - cfg.camera_x_m * math.cos(dyaw), cam_y - cfg.camera_x_m * math.sin(dyaw), dyaw, n
 
 
 class GoalHoming:
@@ -234,14 +156,14 @@ class GoalHoming:
         self._refuted.append((x, y))
         self.drop()
 
-    def add(self, now: float, pose: OdomPose, rel: RelativeGoal) -> GoalEstimate | None:
-        dx, dy, dyaw, n, ambiguous = rel
+    def add(self, now: float, pose: OdomPose, rel: tuple[float, float, float, int]) -> GoalEstimate | None:
+        dx, dy, dyaw, n = rel
         if math.hypot(dx, dy) > self.cfg.max_range_m:
             return None  # the visual approach closes in first
         x, y = pose.to_odom(dx, dy)
         if any(math.hypot(x - rx, y - ry) <= self.cfg.refute_m for rx, ry in self._refuted):
             return None  # the same wrong solve again (see fused)
-        est = GoalEstimate(now, x, y, pose.yaw + dyaw, n, math.hypot(dx, dy), ambiguous)
+        est = GoalEstimate(now, x, y, pose.yaw + dyaw, n, math.hypot(dx, dy))
         self._est.append(est)
         return est
 

@@ -444,10 +444,7 @@ class ControlLoop:
         fresh = self.homing.latest(now, GOAL_FRESH_S)
         pose = self.odometry.pose
         if fresh is not None:
-            # (an ambiguous solve, a flat view whose mirrored pose fits as well, leads but never
-            # stops: nor does the view rule below, which cannot tell the mirror either)
-            return (not fresh.ambiguous and fresh.range_m <= GOAL_POS_TOL_M
-                    and abs(wrap(fresh.yaw - pose.yaw)) <= GOAL_YAW_TOL_RAD)
+            return fresh.range_m <= GOAL_POS_TOL_M and abs(wrap(fresh.yaw - pose.yaw)) <= GOAL_YAW_TOL_RAD
         held = self._goal_est
         if held is None:
             return False

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from test_avoidance import ray_cast
 
 from app.avoidance import field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, FootprintConfig, NavigatorConfig
-from app.homing import GoalHoming, HomingConfig, RelativeGoal, relative_goal_pose
+from app.homing import GoalHoming, HomingConfig, relative_goal_pose
 from app.matching import FeatureMatcher, MatchResult
 from app.mission import arc_for_turn
 from app.odometry import OdomPose, WheelOdometry, wrap
@@ -338,7 +337,7 @@ def test_goal_homing_finds_where_the_goal_picture_was_taken_from_depth() -> None
     matcher, cfg = FeatureMatcher(), HomingConfig()
     with Simulator("warehouse-4") as sim:
         g = matcher.describe(sim.render_at(goal).color)
-        for q in (Pose2D(12.2, 8.4, 1.75), Pose2D(12.3, 8.9, 1.7)):
+        for q in (Pose2D(12.2, 8.4, 1.75), Pose2D(12.9, 8.6, 1.3)):
             frame = sim.render_at(q, depth=True)
             assert frame.depth is not None
             qp, gp = matcher.ratio_pairs(matcher.describe(frame.color), g)
@@ -348,67 +347,6 @@ def test_goal_homing_finds_where_the_goal_picture_was_taken_from_depth() -> None
             x, y = OdomPose(q.x, q.y, q.yaw).to_odom(rel[0], rel[1])
             assert math.hypot(x - goal.x, y - goal.y) < 0.2
             assert abs(wrap(q.yaw + rel[2] - goal.yaw)) < math.radians(5)
-            assert not rel.ambiguous
-        # From the right, 29 inliers on one small flat patch: the pose and its mirror fit within 14 %.
-        # EPnP's pick (the right one here) stands, marked ambiguous: it may lead, not stop the robot.
-        right = _goal_estimate(sim, sim.render_at(goal).color, Pose2D(12.9, 8.6, 1.3), cfg)
-        assert right is not None and right[3]
-
-
-def _goal_estimate(
-    sim: Any, goal_image: Any, at: Any, cfg: HomingConfig
-) -> tuple[float, float, float, bool] | None:
-    """Where homing puts the goal (world x, y, yaw, ambiguous), seen from ``at``; None for none."""
-    matcher = FeatureMatcher()
-    frame = sim.render_at(at, depth=True)
-    qp, gp = matcher.ratio_pairs(matcher.describe(frame.color), matcher.describe(goal_image))
-    rel = relative_goal_pose(qp, gp, frame.depth, frame.intrinsics, frame.intrinsics, matcher.size, cfg)
-    if rel is None:
-        return None
-    x, y = OdomPose(at.x, at.y, at.yaw).to_odom(rel[0], rel[1])
-    return x, y, at.yaw + rel.dyaw, rel.ambiguous
-
-
-def test_a_goal_on_a_wall_is_not_placed_at_its_mirror_image() -> None:
-    # warehouse-8 covered episode 6: the goal picture looks at the yard's checkered east wall from
-    # 13 degrees left of square. From where the robot stopped, EPnP put the goal there (the mirror,
-    # 1.7 m north, 15 degrees right of square): points on one plane fit both. IPPE gives both
-    # solutions and the true one fits clearly better.
-    from hal.sim.geometry import Pose2D
-    from hal.sim.simulator import Simulator
-
-    goal = Pose2D(26.27997, 7.62979, 0.23017)  # the episode's picture
-    stop = Pose2D(26.16104, 9.34266, -0.33226)  # where it stopped
-    flat_cfg = HomingConfig(planar_ratio=0.0)  # the disambiguation off: EPnP's answer as it was
-    with Simulator("warehouse-8", variant="covered") as sim:
-        image = sim.render_at(goal).color
-        mirror = _goal_estimate(sim, image, stop, flat_cfg)
-        est = _goal_estimate(sim, image, stop, HomingConfig())
-    assert mirror is not None and math.hypot(mirror[0] - goal.x, mirror[1] - goal.y) > 1.0
-    assert est is not None and not est[3]
-    assert math.hypot(est[0] - goal.x, est[1] - goal.y) < 0.2
-    assert abs(wrap(est[2] - goal.yaw)) < math.radians(5)
-
-
-def test_a_far_wall_whose_two_solutions_fit_alike_gives_an_ambiguous_estimate() -> None:
-    # warehouse-4 covered episode 0: the goal picture looks 9 m down the packing room at its far
-    # wall. From 1.3 m beside the goal the inliers all lie on that wall, both IPPE solutions fit to
-    # within 15 %, and EPnP's pick is 4 m off: the estimate is marked ambiguous (it cannot stop
-    # the robot). At the goal the racks beside are in view too: not flat, not ambiguous.
-    from hal.sim.geometry import Pose2D
-    from hal.sim.simulator import Simulator
-
-    goal = Pose2D(6.97165, 11.08987, 0.25548)  # the episode's picture
-    at = Pose2D(7.7, 10.25, math.radians(21.0))
-    with Simulator("warehouse-4", variant="covered") as sim:
-        image = sim.render_at(goal).color
-        before = _goal_estimate(sim, image, at, HomingConfig(planar_ratio=0.0))
-        now = _goal_estimate(sim, image, at, HomingConfig())
-        at_goal = _goal_estimate(sim, image, goal, HomingConfig())  # not flat there: the racks beside
-    assert before is not None and math.hypot(before[0] - goal.x, before[1] - goal.y) > 1.0
-    assert now is not None and now[3]
-    assert at_goal is not None and not at_goal[3]
-    assert math.hypot(at_goal[0] - goal.x, at_goal[1] - goal.y) < 0.1
 
 
 def test_the_view_confirms_a_held_goal_only_as_large_as_in_the_picture_and_ahead() -> None:
@@ -441,11 +379,11 @@ def test_the_view_confirms_a_held_goal_only_as_large_as_in_the_picture_and_ahead
 def test_fused_goal_estimate_ignores_outliers_and_needs_agreement() -> None:
     homing = GoalHoming(HomingConfig(min_agreeing=3))
     here = OdomPose()
-    homing.add(0.0, here, RelativeGoal(2.0, 0.0, 0.0, 40))
-    homing.add(0.1, here, RelativeGoal(-1.5, 3.0, 1.0, 40))  # a wrong solve
+    homing.add(0.0, here, (2.0, 0.0, 0.0, 40))
+    homing.add(0.1, here, (-1.5, 3.0, 1.0, 40))  # a wrong solve
     assert homing.fused(0.1) is None  # nothing agrees yet
-    homing.add(0.2, here, RelativeGoal(2.1, 0.1, 0.02, 40))
-    homing.add(0.3, here, RelativeGoal(1.95, -0.05, -0.01, 40))
+    homing.add(0.2, here, (2.1, 0.1, 0.02, 40))
+    homing.add(0.3, here, (1.95, -0.05, -0.01, 40))
     est = homing.fused(0.3)
     assert est is not None and est.x == pytest.approx(2.0, abs=0.1) and est.y == pytest.approx(0.0, abs=0.1)
     assert homing.fused(100.0) is None  # odometry drifts: old estimates expire
@@ -464,7 +402,7 @@ def test_the_goal_once_fused_is_held_until_refuted_and_a_refuted_place_stays_ref
         nonlocal t
         for k in range(n):
             t += 0.1
-            homing.add(t, here, RelativeGoal(dx + 0.01 * k, dy, 0.0, 40))
+            homing.add(t, here, (dx + 0.01 * k, dy, 0.0, 40))
 
     burst(2.0, 0.0, 4)
     held = homing.fused(t)
