@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -23,9 +24,10 @@ import numpy.typing as npt
 from app.odometry import OdomPose, wrap
 from hal.types import Intrinsics
 
-__all__ = ["GoalEstimate", "GoalHoming", "HomingConfig", "relative_goal_pose"]
+__all__ = ["GoalEstimate", "GoalHoming", "HomingConfig", "RelativeGoal", "relative_goal_pose"]
 
 FloatArray = npt.NDArray[np.float64]
+SAME_M, SAME_RAD = 0.005, 0.002  # two estimates, or two robot poses, this close are the same one
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,6 +46,8 @@ class HomingConfig:
     keep: int = 10  # at most this many recent estimates are kept: the nearest, most accurate vote
     refute_m: float = 0.3  # estimates this close to a place the goal view refuted are dropped
     hold_m: float = 1.0  # the goal once fused: only estimates this close to it refine it
+    planar_ratio: float = 0.1  # inliers this flat (off-plane / in-plane spread) have two PnP solutions
+    flip_rms_ratio: float = 1.5  # ... the better kept if it fits this much better than its flip
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,9 +62,69 @@ class GoalEstimate:
     range_m: float  # how far the goal was from the robot when estimated
 
 
+class RelativeGoal(NamedTuple):
+    """The goal axle pose in the robot frame (x ahead, y left) from one frame."""
+
+    dx: float
+    dy: float
+    dyaw: float
+    inliers: int
+
+
 def _k(intr: Intrinsics, size: tuple[int, int]) -> FloatArray:
     sx, sy = size[0] / intr.width, size[1] / intr.height
     return np.array([[intr.fx * sx, 0, intr.ppx * sx], [0, intr.fy * sy, intr.ppy * sy], [0, 0, 1.0]])
+
+
+def _is_planar(pts: FloatArray, cfg: HomingConfig) -> bool:
+    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    return bool(sv[2] < cfg.planar_ratio * sv[1])
+
+
+def _planar_pose(
+    pts: FloatArray, goal_px: FloatArray, k: FloatArray, cfg: HomingConfig
+) -> tuple[FloatArray, FloatArray] | None:
+    """The goal camera's (R, t) from inliers on one plane (a wall, a poster), or None where its
+    mirror fits about as well.
+
+    Points on a plane seen in one picture fit two camera poses, mirrored about the plane's normal
+    (the view from 15 degrees left of square looks almost like the one from 15 degrees right).
+    EPnP returns either: warehouse-8 covered episode 6 got the true goal and its mirror 1.7 m away
+    in turns, frame by frame from one pose, and stopped at the mirror. IPPE gives both solutions
+    with their fit; the better is kept where it fits clearly better. A far wall's flips fit alike
+    (warehouse-4's packing room: EPnP's picks strewn over 5 m); refusing those frames left the
+    robot no estimate to approach a far goal view by, so there EPnP's pick stands, as before.
+    """
+    centre = pts.mean(axis=0)
+    _, _, axes = np.linalg.svd(pts - centre)
+    if np.linalg.det(axes) < 0:
+        axes[2] *= -1  # a rotation, not a reflection
+    on_plane = (pts - centre) @ axes.T
+    on_plane[:, 2] = 0.0
+    n, rvecs, tvecs, rms = cv2.solvePnPGeneric(on_plane, goal_px.astype(np.float64), k, None,
+                                               flags=cv2.SOLVEPNP_IPPE)
+    if n < 1:
+        return None
+    err = np.asarray(rms, dtype=np.float64).ravel()
+    order = np.argsort(err)
+    if n >= 2 and err[order[1]] < cfg.flip_rms_ratio * max(err[order[0]], 1e-9):
+        return None
+    best = int(order[0])
+    rot_plane, _ = cv2.Rodrigues(rvecs[best])
+    # goal <- plane <- query: p_plane = axes @ (p - centre)
+    rot = rot_plane @ axes
+    return rot, rot_plane @ (-axes @ centre) + np.asarray(tvecs[best], dtype=np.float64).ravel()
+
+
+def _support(
+    pts: FloatArray, goal_px: FloatArray, rot: FloatArray, t: FloatArray, k: FloatArray, px: float
+) -> npt.NDArray[np.intp]:
+    """Indices of the points that ``(rot, t)`` projects within ``px`` of their goal pixels."""
+    cam = pts @ rot.T + t
+    front = cam[:, 2] > 1e-6
+    proj = cam @ k.T
+    uv = proj[:, :2] / np.where(front, proj[:, 2], 1.0)[:, None]
+    return np.flatnonzero(front & (np.linalg.norm(uv - goal_px, axis=1) < px)).astype(np.intp)
 
 
 def relative_goal_pose(
@@ -71,8 +135,8 @@ def relative_goal_pose(
     goal_intr: Intrinsics,
     size: tuple[int, int],
     cfg: HomingConfig,
-) -> tuple[float, float, float, int] | None:
-    """(dx, dy, dyaw, inliers) of the goal axle pose in the robot frame (x ahead, y left), or None.
+) -> RelativeGoal | None:
+    """Where the goal picture was taken, relative to the robot, or None.
 
     ``query_px`` / ``goal_px`` are matched pixels at the matcher's working ``size``; ``depth`` is
     the query frame's aligned depth (metres, 0 = none) at its own resolution.
@@ -107,6 +171,15 @@ def relative_goal_pose(
     rot, _ = cv2.Rodrigues(rvec)
     t = np.asarray(tvec, dtype=np.float64).ravel()
     idx = np.asarray(inliers, dtype=np.intp).ravel()
+    # On one plane, IPPE's better solution where it fits clearly better; else EPnP's pick stands
+    flat = None
+    if _is_planar(x3[idx], cfg):
+        flat = _planar_pose(x3[idx], goal_px[ok][idx], _k(goal_intr, size), cfg)
+    if flat is not None:
+        rot, t = flat
+        idx = _support(x3, goal_px[ok], rot, t, _k(goal_intr, size), cfg.reprojection_px)
+        if len(idx) < cfg.min_inliers:
+            return None
     pts = x3[idx]
     in_goal = pts @ rot.T + t  # the inlier points in the goal camera's frame
     if (in_goal[:, 2] <= cfg.min_depth_m).any():
@@ -127,7 +200,16 @@ def relative_goal_pose(
     # camera frame: x right, y down, z ahead -> robot frame: x ahead, y left
     dyaw = math.atan2(-axis[0], axis[2])
     cam_x, cam_y = cfg.camera_x_m + centre[2], -centre[0]
-    return cam_x - cfg.camera_x_m * math.cos(dyaw), cam_y - cfg.camera_x_m * math.sin(dyaw), dyaw, n
+    dx, dy = cam_x - cfg.camera_x_m * math.cos(dyaw), cam_y - cfg.camera_x_m * math.sin(dyaw)
+    return RelativeGoal(dx, dy, dyaw, len(idx))
+
+
+def _same(a: GoalEstimate, b: GoalEstimate) -> bool:
+    return math.hypot(a.x - b.x, a.y - b.y) < SAME_M and abs(wrap(a.yaw - b.yaw)) < SAME_RAD
+
+
+def _still(a: OdomPose, b: OdomPose) -> bool:
+    return math.hypot(a.x - b.x, a.y - b.y) < SAME_M and abs(wrap(a.yaw - b.yaw)) < SAME_RAD
 
 
 class GoalHoming:
@@ -139,6 +221,7 @@ class GoalHoming:
         self._est: deque[GoalEstimate] = deque(maxlen=self.cfg.keep)
         self._held: GoalEstimate | None = None  # the goal being driven to (see fused)
         self._refuted: list[tuple[float, float]] = []  # odometry-frame places the goal is not
+        self._from: OdomPose | None = None  # where the robot stood for the last estimate
 
     def reset(self) -> None:
         """A new goal: everything forgotten, the refuted places too."""
@@ -156,7 +239,7 @@ class GoalHoming:
         self._refuted.append((x, y))
         self.drop()
 
-    def add(self, now: float, pose: OdomPose, rel: tuple[float, float, float, int]) -> GoalEstimate | None:
+    def add(self, now: float, pose: OdomPose, rel: RelativeGoal) -> GoalEstimate | None:
         dx, dy, dyaw, n = rel
         if math.hypot(dx, dy) > self.cfg.max_range_m:
             return None  # the visual approach closes in first
@@ -164,7 +247,15 @@ class GoalHoming:
         if any(math.hypot(x - rx, y - ry) <= self.cfg.refute_m for rx, ry in self._refuted):
             return None  # the same wrong solve again (see fused)
         est = GoalEstimate(now, x, y, pose.yaw + dyaw, n, math.hypot(dx, dy))
-        self._est.append(est)
+        last = self._est[-1] if self._est else None
+        if last is not None and _same(last, est) and self._from is not None and _still(self._from, pose):
+            # The same view from the same place: one observation, not another vote. (Standing at
+            # warehouse-8 base episode 5's goal, one wrong solve came three times, a tick apart, and
+            # outvoted the five right ones before it.) It stays fresh.
+            self._est[-1] = est
+        else:
+            self._est.append(est)
+        self._from = pose
         return est
 
     def latest(self, now: float, max_age_s: float) -> GoalEstimate | None:

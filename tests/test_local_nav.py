@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from test_avoidance import ray_cast
 
 from app.avoidance import field_guard, nudge_through, scan_points
 from app.config import AvoidanceConfig, FootprintConfig, NavigatorConfig
-from app.homing import GoalHoming, HomingConfig, relative_goal_pose
+from app.homing import GoalHoming, HomingConfig, RelativeGoal, relative_goal_pose
 from app.matching import FeatureMatcher, MatchResult
 from app.mission import arc_for_turn
 from app.odometry import OdomPose, WheelOdometry, wrap
@@ -349,6 +350,41 @@ def test_goal_homing_finds_where_the_goal_picture_was_taken_from_depth() -> None
             assert abs(wrap(q.yaw + rel[2] - goal.yaw)) < math.radians(5)
 
 
+def _goal_estimate(
+    sim: Any, goal_image: Any, at: Any, cfg: HomingConfig
+) -> tuple[float, float, float] | None:
+    """Where homing puts the goal (world x, y, yaw), seen from ``at``; None for no estimate."""
+    matcher = FeatureMatcher()
+    frame = sim.render_at(at, depth=True)
+    qp, gp = matcher.ratio_pairs(matcher.describe(frame.color), matcher.describe(goal_image))
+    rel = relative_goal_pose(qp, gp, frame.depth, frame.intrinsics, frame.intrinsics, matcher.size, cfg)
+    if rel is None:
+        return None
+    x, y = OdomPose(at.x, at.y, at.yaw).to_odom(rel[0], rel[1])
+    return x, y, at.yaw + rel.dyaw
+
+
+def test_a_goal_on_a_wall_is_not_placed_at_its_mirror_image() -> None:
+    # warehouse-8 covered episode 6: the goal picture looks at the yard's checkered east wall from
+    # 13 degrees left of square. From where the robot stopped, EPnP put the goal there (the mirror,
+    # 1.7 m north, 15 degrees right of square): points on one plane fit both. IPPE gives both
+    # solutions and the true one fits clearly better.
+    from hal.sim.geometry import Pose2D
+    from hal.sim.simulator import Simulator
+
+    goal = Pose2D(26.27997, 7.62979, 0.23017)  # the episode's picture
+    stop = Pose2D(26.16104, 9.34266, -0.33226)  # where it stopped
+    flat_cfg = HomingConfig(planar_ratio=0.0)  # the disambiguation off: EPnP's answer as it was
+    with Simulator("warehouse-8", variant="covered") as sim:
+        image = sim.render_at(goal).color
+        mirror = _goal_estimate(sim, image, stop, flat_cfg)
+        est = _goal_estimate(sim, image, stop, HomingConfig())
+    assert mirror is not None and math.hypot(mirror[0] - goal.x, mirror[1] - goal.y) > 1.0
+    assert est is not None
+    assert math.hypot(est[0] - goal.x, est[1] - goal.y) < 0.2
+    assert abs(wrap(est[2] - goal.yaw)) < math.radians(5)
+
+
 def test_the_view_confirms_a_held_goal_only_as_large_as_in_the_picture_and_ahead() -> None:
     # warehouse-4 base episode 0: a goal picture looking far down a room gives no fresh estimate at
     # the goal; the held one stands if the view itself agrees with where homing put the robot.
@@ -379,15 +415,31 @@ def test_the_view_confirms_a_held_goal_only_as_large_as_in_the_picture_and_ahead
 def test_fused_goal_estimate_ignores_outliers_and_needs_agreement() -> None:
     homing = GoalHoming(HomingConfig(min_agreeing=3))
     here = OdomPose()
-    homing.add(0.0, here, (2.0, 0.0, 0.0, 40))
-    homing.add(0.1, here, (-1.5, 3.0, 1.0, 40))  # a wrong solve
+    homing.add(0.0, here, RelativeGoal(2.0, 0.0, 0.0, 40))
+    homing.add(0.1, here, RelativeGoal(-1.5, 3.0, 1.0, 40))  # a wrong solve
     assert homing.fused(0.1) is None  # nothing agrees yet
-    homing.add(0.2, here, (2.1, 0.1, 0.02, 40))
-    homing.add(0.3, here, (1.95, -0.05, -0.01, 40))
+    homing.add(0.2, here, RelativeGoal(2.1, 0.1, 0.02, 40))
+    homing.add(0.3, here, RelativeGoal(1.95, -0.05, -0.01, 40))
     est = homing.fused(0.3)
     assert est is not None and est.x == pytest.approx(2.0, abs=0.1) and est.y == pytest.approx(0.0, abs=0.1)
     assert homing.fused(100.0) is None  # odometry drifts: old estimates expire
 
+
+
+def test_the_same_view_from_the_same_place_is_one_vote_and_stays_fresh() -> None:
+    # warehouse-8 base episode 5: standing at the goal, one wrong solve came three times, a tick
+    # apart (the same view), and outvoted the right ones before it.
+    homing = GoalHoming(HomingConfig(min_agreeing=3, keep=10))
+    for k in range(3):  # driving in: three right estimates from three places
+        homing.add(0.1 * k, OdomPose(0.1 * k, 0.0, 0.0), RelativeGoal(2.0 - 0.1 * k, 0.0, 0.0, 40))
+    standing = OdomPose(0.3, 0.0, 0.0)
+    for k in range(4):  # standing: the same wrong solve, every tick
+        homing.add(1.0 + 0.1 * k, standing, RelativeGoal(1.0, 0.6, 0.4, 21))
+    held = homing.fused(1.3)
+    assert held is not None
+    assert held.x == pytest.approx(2.0, abs=0.05) and held.y == pytest.approx(0.0, abs=0.05)
+    latest = homing.latest(1.3, 0.05)
+    assert latest is not None and latest.t == pytest.approx(1.3) and latest.inliers == 21  # still fresh
 
 
 def test_the_goal_once_fused_is_held_until_refuted_and_a_refuted_place_stays_refuted() -> None:
@@ -402,7 +454,7 @@ def test_the_goal_once_fused_is_held_until_refuted_and_a_refuted_place_stays_ref
         nonlocal t
         for k in range(n):
             t += 0.1
-            homing.add(t, here, (dx + 0.01 * k, dy, 0.0, 40))
+            homing.add(t, here, RelativeGoal(dx + 0.01 * k, dy, 0.0, 40))
 
     burst(2.0, 0.0, 4)
     held = homing.fused(t)
