@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -56,8 +55,6 @@ STUCK_SPEED = 0.02  # m/s: slower than this counts as standing
 STUCK_TURN = 0.05  # rad/s
 CYCLE_S = 0.1  # the control period the cycle counts below are written for
 STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
-STALL_M = 0.05  # moved less than this over STUCK_CYCLES ...
-STALL_RAD = 0.15  # ... and turned less than this: standing, however the commands dither
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
 VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a search vantage point is
@@ -197,7 +194,6 @@ class ControlLoop:
         self._last_bearing: float | None = None
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
-        self._recent: deque[OdomPose] = deque(maxlen=STUCK_CYCLES)  # the odometry of the last cycles
         self._turn_refused = False  # the last cycle's turn in place would swing into a remembered echo
         self._room_backed = 0.0  # m backed off for turns the field refused, since one was let through
         self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
@@ -1028,14 +1024,7 @@ class ControlLoop:
         slowly, then turn toward avoidance's open heading, so the next cycles see a way round
         instead of standing until the leg time-out."""
         wants = abs(desired.linear) >= STUCK_SPEED or abs(desired.angular) >= STUCK_TURN
-        pose = self.odometry.pose
-        self._recent.append(pose)
-        # Standing is what the command says, or what the wheels did: creeping and twitching from
-        # side to side on the spot is standing too (warehouse-8 obstacles, seed 1, episode 10: 100 s
-        # facing dock-a's pillar at 0.01 m/s, the turn rate's sign changing every few cycles, so the
-        # count never reached STUCK_CYCLES).
-        standing = (abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN) or stalled(
-            self._recent, STUCK_CYCLES)
+        standing = abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN
         self._stuck = next_stuck_count(self._stuck, wants=wants, standing=standing)
         if self._stuck == STUCK_CYCLES and self._target_kind == "goal" and self._goal_est is not None:
             # the estimate is behind an obstacle or outside the room: a wrong estimate
@@ -1261,15 +1250,6 @@ def goal_back_off(
     if backed_m >= GOAL_BACK_M or not back_clear():
         return None, backed_m
     return back, backed_m + step_m
-
-
-def stalled(recent: Sequence[OdomPose], cycles: int) -> bool:
-    """Over the last ``cycles`` odometry poses the robot moved less than STALL_M and turned less
-    than STALL_RAD, net."""
-    if len(recent) < cycles:
-        return False
-    a, b = recent[-cycles], recent[-1]
-    return math.hypot(b.x - a.x, b.y - a.y) < STALL_M and abs(wrap(b.yaw - a.yaw)) < STALL_RAD
 
 
 def next_stuck_count(count: int, *, wants: bool, standing: bool) -> int:

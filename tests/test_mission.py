@@ -151,24 +151,6 @@ def test_a_stuck_recovery_round_is_finished_once_begun() -> None:
     assert next_stuck_count(5, wants=True, standing=False) == 0  # before a recovery, a move resets
 
 
-
-
-def test_creeping_and_twitching_on_the_spot_is_standing() -> None:
-    """warehouse-8 obstacles (seed 1) episode 10 faced dock-a's pillar for 100 s at 0.01 m/s, the
-    turn rate's sign flipping every few cycles: the commands never looked like standing. The wheels'
-    net motion over the stuck window does."""
-    from app.mission import STALL_M, STALL_RAD, STUCK_CYCLES, stalled
-
-    def poses(step_m: float, yaws: list[float]) -> list[OdomPose]:
-        return [OdomPose(6.2 + step_m * k, 3.0, yaws[k % len(yaws)]) for k in range(STUCK_CYCLES)]
-
-    twitching = poses(0.001, [2.4, 2.41, 2.39, 2.405])  # 3 cm and +-0.6 deg in 3 s
-    assert stalled(twitching, STUCK_CYCLES)
-    assert not stalled(twitching[1:], STUCK_CYCLES)  # too short a record to say
-    driving = poses(STALL_M / (STUCK_CYCLES - 1) * 1.5, [2.4])  # slow, but it gets somewhere
-    assert not stalled(driving, STUCK_CYCLES)
-    turning = [OdomPose(6.2, 3.0, 0.01 * k) for k in range(STUCK_CYCLES)]  # in place, 0.1 rad/s
-    assert 0.01 * (STUCK_CYCLES - 1) > STALL_RAD and not stalled(turning, STUCK_CYCLES)
 def test_a_goal_view_seen_too_large_is_backed_away_from_then_closed_in_on() -> None:
     from app.mission import GOAL_BACK_M, goal_back_off
 
