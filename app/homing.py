@@ -150,7 +150,7 @@ def relative_goal_pose(
     ok = (z >= cfg.min_depth_m) & (z <= cfg.max_depth_m)
     if int(ok.sum()) < cfg.min_inliers:
         return None
-    kq = _k(query_intr, size)
+    kq, kg = _k(query_intr, size), _k(goal_intr, size)
     zs = z[ok]
     xs = (query_px[ok, 0] - kq[0, 2]) / kq[0, 0] * zs
     ys = (query_px[ok, 1] - kq[1, 2]) / kq[1, 1] * zs
@@ -158,7 +158,7 @@ def relative_goal_pose(
     found, rvec, tvec, inliers = cv2.solvePnPRansac(
         x3,
         goal_px[ok].astype(np.float64),
-        _k(goal_intr, size),
+        kg,
         None,
         iterationsCount=200,
         reprojectionError=cfg.reprojection_px,
@@ -174,10 +174,10 @@ def relative_goal_pose(
     # On one plane, IPPE's better solution where it fits clearly better; else EPnP's pick stands
     flat = None
     if _is_planar(x3[idx], cfg):
-        flat = _planar_pose(x3[idx], goal_px[ok][idx], _k(goal_intr, size), cfg)
+        flat = _planar_pose(x3[idx], goal_px[ok][idx], kg, cfg)
     if flat is not None:
         rot, t = flat
-        idx = _support(x3, goal_px[ok], rot, t, _k(goal_intr, size), cfg.reprojection_px)
+        idx = _support(x3, goal_px[ok], rot, t, kg, cfg.reprojection_px)
         if len(idx) < cfg.min_inliers:
             return None
     pts = x3[idx]
@@ -204,11 +204,8 @@ def relative_goal_pose(
     return RelativeGoal(dx, dy, dyaw, len(idx))
 
 
-def _same(a: GoalEstimate, b: GoalEstimate) -> bool:
-    return math.hypot(a.x - b.x, a.y - b.y) < SAME_M and abs(wrap(a.yaw - b.yaw)) < SAME_RAD
-
-
-def _still(a: OdomPose, b: OdomPose) -> bool:
+def _same(a: GoalEstimate | OdomPose, b: GoalEstimate | OdomPose) -> bool:
+    """Two estimates, or two robot poses, that are one and the same."""
     return math.hypot(a.x - b.x, a.y - b.y) < SAME_M and abs(wrap(a.yaw - b.yaw)) < SAME_RAD
 
 
@@ -248,7 +245,7 @@ class GoalHoming:
             return None  # the same wrong solve again (see fused)
         est = GoalEstimate(now, x, y, pose.yaw + dyaw, n, math.hypot(dx, dy))
         last = self._est[-1] if self._est else None
-        if last is not None and _same(last, est) and self._from is not None and _still(self._from, pose):
+        if last is not None and _same(last, est) and self._from is not None and _same(self._from, pose):
             # The same view from the same place: one observation, not another vote. (Standing at
             # warehouse-8 base episode 5's goal, one wrong solve came three times, a tick apart, and
             # outvoted the five right ones before it.) It stays fresh.
