@@ -260,6 +260,16 @@ class GoalHoming:
             return self._est[-1]
         return None
 
+    def latest_agreeing(self, now: float, max_age_s: float) -> GoalEstimate | None:
+        """``latest``, unless the held goal's group outvotes it (farther than agree_m from it): an
+        outlier is not the goal's word. (At warehouse-8 base episode 5's goal one wrong solve, 0.76 m
+        off, came again every tick while the robot stood, and the right place was refuted.)"""
+        fresh = self.latest(now, max_age_s)
+        held = self._held
+        if fresh is None or held is None:
+            return fresh
+        return fresh if math.hypot(fresh.x - held.x, fresh.y - held.y) <= self.cfg.agree_m else None
+
     def fused(self, now: float) -> GoalEstimate | None:
         """The goal: the median of the largest group of agreeing estimates, then held.
 

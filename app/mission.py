@@ -437,16 +437,11 @@ class ControlLoop:
         not both)."""
         if match.m_s < GOAL_M_S_AT:
             return False
-        fresh = self.homing.latest(now, GOAL_FRESH_S)
+        fresh = self.homing.latest_agreeing(now, GOAL_FRESH_S)  # (an outlier: the view decides)
         pose = self.odometry.pose
-        held = self._goal_est
-        # A fresh solve the held goal's group outvotes is an outlier, not the goal's word: at
-        # warehouse-8 base episode 5's goal one wrong solve, 0.76 m off, came again every tick
-        # while the robot stood, and the right place was refuted as unconfirmed. The view decides.
-        outlier = (fresh is not None and held is not None
-                   and math.hypot(fresh.x - held.x, fresh.y - held.y) > self.homing.cfg.agree_m)
-        if fresh is not None and not outlier:
+        if fresh is not None:
             return fresh.range_m <= GOAL_POS_TOL_M and abs(wrap(fresh.yaw - pose.yaw)) <= GOAL_YAW_TOL_RAD
+        held = self._goal_est
         if held is None:
             return False
         away = math.hypot(held.x - pose.x, held.y - pose.y)

@@ -440,6 +440,10 @@ def test_the_same_view_from_the_same_place_is_one_vote_and_stays_fresh() -> None
     assert held.x == pytest.approx(2.0, abs=0.05) and held.y == pytest.approx(0.0, abs=0.05)
     latest = homing.latest(1.3, 0.05)
     assert latest is not None and latest.t == pytest.approx(1.3) and latest.inliers == 21  # still fresh
+    assert homing.latest_agreeing(1.3, 0.05) is None  # outvoted by the held goal's group: no say in the stop
+    homing.add(1.4, OdomPose(0.35, 0.0, 0.0), RelativeGoal(1.62, 0.02, 0.0, 40))  # one that agrees
+    agreeing = homing.latest_agreeing(1.4, 0.05)
+    assert agreeing is not None and agreeing.inliers == 40
 
 
 def test_the_goal_once_fused_is_held_until_refuted_and_a_refuted_place_stays_refuted() -> None:
