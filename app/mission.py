@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -55,6 +56,9 @@ STUCK_SPEED = 0.02  # m/s: slower than this counts as standing
 STUCK_TURN = 0.05  # rad/s
 CYCLE_S = 0.1  # the control period the cycle counts below are written for
 STUCK_CYCLES = 30  # 3 s standing while the policy wants to move
+STALL_M = 0.04  # moved less than this over STUCK_CYCLES (STUCK_SPEED for 3 s is 0.06 m) ...
+STALL_RAD = 0.1  # ... and turned less than this (STUCK_TURN for 3 s is 0.15 rad): standing,
+#                  however the commands dither
 BACK_OFF_CYCLES = 15  # then 1.5 s of slow reversing ...
 TURN_CYCLES = 20  # ... and 2 s turning toward the open heading, repeated while still stuck
 VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a search vantage point is
@@ -194,6 +198,8 @@ class ControlLoop:
         self._last_bearing: float | None = None
         self._pending: dict[str, Any] = {}
         self._stuck = 0  # consecutive seek cycles in which avoidance kept the robot standing
+        self._stalled = False  # some of those cycles were standing by the wheels only (stalled())
+        self._recent: deque[OdomPose] = deque(maxlen=STUCK_CYCLES)  # the odometry of the last cycles
         self._turn_refused = False  # the last cycle's turn in place would swing into a remembered echo
         self._room_backed = 0.0  # m backed off for turns the field refused, since one was let through
         self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
@@ -713,6 +719,7 @@ class ControlLoop:
     def _twist_for(self, cmd: NavCommand, match: MatchResult | None, extras: Any) -> Twist:
         if cmd.mode is Mode.STOP:
             self._stuck = 0
+            self._recent.clear()  # standing on purpose is no stall
             return cmd.twist if cmd.twist is not None else Twist()
         desired = self._policy_twist(cmd, match, extras)
         scan = self.lidar.latest()
@@ -823,7 +830,10 @@ class ControlLoop:
             there = (self._goal_turn is not None or self._at_goal_est is not None) and not self._settle_off
             if homing_drives_on(away, there, self._drive_cut):
                 self._goal_turn = None
-                drive = drive_to(pose, goal.x, goal.y, self.exit_search.cfg, speed=0.25)
+                # by way of the local plan: the straight line can run into a gap too narrow to
+                # pass (warehouse-8 moved 0 stood 500 s in the 0.4 m between the moved pallet and
+                # a pillar, 3.8 m from its goal)
+                drive = drive_to(pose, *self._planned(pose, goal.x, goal.y), self.exit_search.cfg, speed=0.25)
                 if (away <= GOAL_SETTLE_M and drive.linear == 0.0 and drive.angular != 0.0
                         and not self._may_turn_in_place(drive)):
                     self._drive_cut = True  # the last few centimetres begin with a turn that is cut
@@ -1019,10 +1029,22 @@ class ControlLoop:
         slowly, then turn toward avoidance's open heading, so the next cycles see a way round
         instead of standing until the leg time-out."""
         wants = abs(desired.linear) >= STUCK_SPEED or abs(desired.angular) >= STUCK_TURN
-        standing = abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN
-        self._stuck = next_stuck_count(self._stuck, wants=wants, standing=standing)
-        if self._stuck == STUCK_CYCLES and self._target_kind == "goal" and self._goal_est is not None:
-            # the estimate is behind an obstacle or outside the room: a wrong estimate
+        self._recent.append(self.odometry.pose)
+        commanded = abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN
+        # Standing is what the command says, or what the wheels did: creeping and twitching from
+        # side to side on the spot is standing too (warehouse-8 moved, episode 0: from 64 s in a
+        # 0.4 m gap between the moved pallet and a pillar, the turn rate's sign changing every few
+        # cycles, so the count never reached STUCK_CYCLES; seed 1's obstacles 10 faced dock-a's
+        # pillar so for 100 s).
+        wheels = not commanded and stalled(self._recent, STUCK_CYCLES)
+        before = self._stuck
+        self._stuck = next_stuck_count(before, wants=wants, standing=commanded or wheels)
+        self._stalled = self._stuck > 0 and (wheels or (before > 0 and self._stalled))
+        if (self._stuck == STUCK_CYCLES and not self._stalled and self._target_kind == "goal"
+                and self._goal_est is not None):
+            # Held standing by avoidance: the estimate is behind an obstacle or outside the room, a
+            # wrong estimate. Not where the wheels alone say so: dithering in a tight spot on the
+            # way to the right estimate dropped it, round after round (warehouse-8 moved 0 again).
             log.info("goal_estimate_unreachable")
             self._drop_goal_estimate()
         if self._stuck >= STUCK_CYCLES:
@@ -1245,6 +1267,15 @@ def goal_back_off(
     if backed_m >= GOAL_BACK_M or not back_clear():
         return None, backed_m
     return back, backed_m + step_m
+
+
+def stalled(recent: Sequence[OdomPose], cycles: int) -> bool:
+    """Over the last ``cycles`` odometry poses the robot moved less than STALL_M and turned less
+    than STALL_RAD, net."""
+    if len(recent) < cycles:
+        return False
+    a, b = recent[-cycles], recent[-1]
+    return math.hypot(b.x - a.x, b.y - a.y) < STALL_M and abs(wrap(b.yaw - a.yaw)) < STALL_RAD
 
 
 def next_stuck_count(count: int, *, wants: bool, standing: bool) -> int:

@@ -151,6 +151,27 @@ def test_a_stuck_recovery_round_is_finished_once_begun() -> None:
     assert next_stuck_count(5, wants=True, standing=False) == 0  # before a recovery, a move resets
 
 
+def test_creeping_and_twitching_on_the_spot_is_standing() -> None:
+    """warehouse-8 moved episode 0 stood in a 0.4 m gap from 64 s, creeping at 0.01 m/s, the turn
+    rate's sign flipping every few cycles: the commands never looked like standing. The wheels' net
+    motion over the stuck window does; slow driving or turning in place at the stuck thresholds'
+    speeds does not."""
+    from app.mission import STUCK_CYCLES, STUCK_SPEED, STUCK_TURN, stalled
+
+    def poses(step_m: float, yaws: list[float]) -> list[OdomPose]:
+        return [OdomPose(25.8 + step_m * k, 10.0, yaws[k % len(yaws)]) for k in range(STUCK_CYCLES)]
+
+    twitching = poses(0.001, [2.4, 2.41, 2.39, 2.405])  # 3 cm and +-0.6 deg in 3 s
+    assert stalled(twitching, STUCK_CYCLES)
+    assert not stalled(twitching[1:], STUCK_CYCLES)  # too short a record to say
+    assert stalled([OdomPose(25.8, 10.0, -3.13), *twitching[1:-1], OdomPose(25.8, 10.0, 3.13)],
+                   STUCK_CYCLES)  # 0.02 rad across the wrap is no turn
+    creeping = poses(STUCK_SPEED * 0.1, [2.4])  # as slow as a command can be and still be moving
+    assert not stalled(creeping, STUCK_CYCLES)
+    turning = [OdomPose(25.8, 10.0, STUCK_TURN * 0.1 * k) for k in range(STUCK_CYCLES)]
+    assert not stalled(turning, STUCK_CYCLES)
+
+
 def test_a_goal_view_seen_too_large_is_backed_away_from_then_closed_in_on() -> None:
     from app.mission import GOAL_BACK_M, goal_back_off
 
