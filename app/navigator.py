@@ -289,7 +289,7 @@ TRANSITIONS: Final[list[dict[str, Any]]] = [
     {"trigger": "off_plan", "source": ["seek_transit", "approach_goal"], "dest": "replan",
      "conditions": ["off_the_plan"], "before": ["_place_at_evidence"],
      "doc": "the belief names a room off the plan for navigator.replan_cycles (kidnapped, wrong door); "
-            "room_change_cycles with no doorway passed"},
+            "room_change_cycles with no doorway passed; the room the leg leads to for room_change_cycles"},
     {"trigger": "route_around", "source": "seek_transit", "dest": "replan",
      "conditions": ["doorway_blocked"], "before": ["_block_edge"],
      "doc": "the policy cannot pass the edge's doorway, and another way exists: Dijkstra without that edge"},
@@ -693,8 +693,10 @@ class Navigator:
 
     def off_the_plan(self) -> bool:
         room = self._run_room
-        if room is None or self._run_len < self.cfg.replan_cycles or room in self._on_plan_rooms():
+        if room is None or self._run_len < self.cfg.replan_cycles:
             return False
+        if room in self._on_plan_rooms():
+            return self._ahead_of_the_plan(room)
         left = room == self._left_room()
         if left and self._entry_confirmed and self._run_len < self.cfg.room_change_cycles:
             # RoomNet named the room entered steadily after the crossing: the crossing was real, and
@@ -727,6 +729,20 @@ class Navigator:
         door = ", no doorway passed" if gated else ""
         run = f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles"
         return self._because(f"{run}, off {where}{door}")
+
+    def _ahead_of_the_plan(self, room: str) -> bool:
+        """The belief names the room the transit sought leads to, for room_change_cycles: the robot
+        is in it already (the room the leg began in was a misread, or the doorway was crossed
+        unseen), and seeking the way into it from there goes nowhere. RoomNet sees that room
+        through its doorway before the crossing, but not for that long. (Warehouse-8 obstacles
+        episode 8: in the aisle, a 3 s read of dock-b replanned from there; RoomNet then read the
+        aisle for 58 s while the robot sought dock-b -> aisle, until the leg's 180 s time-out.)"""
+        target = self._target
+        if (target is None or target.kind != "transit" or room == target.room
+                or self._run_len < self.cfg.room_change_cycles):
+            return False
+        run = f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles"
+        return self._because(f"{run}, ahead of {target.name}")
 
     def doorway_blocked(self) -> bool:
         report = self._report()

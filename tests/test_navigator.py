@@ -511,6 +511,26 @@ def test_the_current_next_and_just_left_rooms_are_on_the_plan() -> None:
     assert sim.state == "seek_transit" and str(sim.nav.status.plan[sim.nav.status.leg]) == "aisle->office"
 
 
+def test_in_the_room_the_leg_leads_to_for_a_long_run_replans_from_there() -> None:
+    """warehouse-8 obstacles episode 8 sought dock-b -> aisle for 180 s while RoomNet read the aisle
+    for 58 s of it: the room the transit leads to, named for room_change_cycles, is where the robot
+    is, and the plan goes on from there; a shorter run (a look through the doorway) is not."""
+    cfg = replace(CFG, room_change_cycles=40)
+    sim = Sim(cfg)
+    sim.to_seek("dock")
+    for i in range(cfg.room_change_cycles - 1):
+        sim.tick(estimate=estimate("aisle"))
+        assert sim.state == "seek_transit" and sim.nav.status.leg == 0, f"replanned after {i + 1} cycles"
+    assert str(sim.nav.status.plan[0]) == "dock->aisle"
+    cmd = sim.tick(estimate=estimate("aisle"))
+    assert [str(e) for e in cmd.status.plan] == ["aisle->office"] and cmd.status.room == "aisle"
+    replan = [r for r in sim.nav.history if r.dest == "replan"][-1]
+    assert replan.trigger == "off_plan" and "ahead of dock->aisle" in replan.reason
+    sim.reach("aisle")  # and on to the goal from there
+    sim.tick(target=sim.report(m_s=0.4, identified=True, reached=True))
+    assert sim.state == "goal_reached"
+
+
 def test_still_in_the_room_just_left_after_the_grace_is_a_false_reached_and_replans() -> None:
     cfg = replace(CFG, left_room_grace_s=3.0, left_room_cycles=8)
     sim = Sim(cfg)
