@@ -1036,7 +1036,11 @@ class ControlLoop:
         # 0.4 m gap between the moved pallet and a pillar, the turn rate's sign changing every few
         # cycles, so the count never reached STUCK_CYCLES; seed 1's obstacles 10 faced dock-a's
         # pillar so for 100 s).
-        wheels = not commanded and stalled(self._recent, STUCK_CYCLES)
+        # Only for a policy that wants to get somewhere: a turn in place that the field cuts to
+        # slivers has its own ways out (make_room, goal_turn's long way round), and the recovery's
+        # back-off every 10 s took them away (warehouse-4 obstacles episode 9, turning beside a box
+        # in the dock, lost its goal).
+        wheels = not commanded and abs(desired.linear) >= STUCK_SPEED and stalled(self._recent, STUCK_CYCLES)
         before = self._stuck
         self._stuck = next_stuck_count(before, wants=wants, standing=commanded or wheels)
         self._stalled = self._stuck > 0 and (wheels or (before > 0 and self._stalled))
