@@ -68,6 +68,7 @@ DOORWAY_CLEAR_M = 1.0  # just through a doorway, a turn in place waits until the
 DOORWAY_CLEAR_M_S = 0.15  # ... or clear of the jambs, driving on at this speed (_clear_of_doorway)
 PLAN_EVERY_S = 0.5  # the local plan is renewed this often (9 ms on this machine's core) ...
 PLAN_NEAR_M = 0.5  # ... and not used for the last this of the way (the point is in plain view)
+GOAL_PLAN_M = 1.5  # homing uses the local plan only while its goal estimate is farther than this
 RECOVERY_HORIZON_S = 1.0  # each cycle of a recovery move must keep clear for this long ahead
 ENTRY_REJECT_M = 1.8  # openings this close to where the robot entered a room are the way it came
 ENTRY_BEHIND_M = 0.5  # search vantage points must lie this far ahead of the entry doorway's plane
@@ -830,10 +831,14 @@ class ControlLoop:
             there = (self._goal_turn is not None or self._at_goal_est is not None) and not self._settle_off
             if homing_drives_on(away, there, self._drive_cut):
                 self._goal_turn = None
-                # by way of the local plan: the straight line can run into a gap too narrow to
-                # pass (warehouse-8 moved 0 stood 500 s in the 0.4 m between the moved pallet and
-                # a pillar, 3.8 m from its goal)
-                drive = drive_to(pose, *self._planned(pose, goal.x, goal.y), self.exit_search.cfg, speed=0.25)
+                # By way of the local plan from afar: the straight line can run into a gap too
+                # narrow to pass (warehouse-8 moved 0 stood 500 s in the 0.4 m between the moved
+                # pallet and a pillar, 3.8 m from its goal). Not for the last GOAL_PLAN_M: a goal
+                # beside a wall is never on a clear line, and the carrot drew the robot aside and
+                # back 0.5 m from its goal until the time-out (warehouse-4 base episode 9).
+                far = away > GOAL_PLAN_M
+                to = self._planned(pose, goal.x, goal.y) if far else (goal.x, goal.y)
+                drive = drive_to(pose, *to, self.exit_search.cfg, speed=0.25)
                 if (away <= GOAL_SETTLE_M and drive.linear == 0.0 and drive.angular != 0.0
                         and not self._may_turn_in_place(drive)):
                     self._drive_cut = True  # the last few centimetres begin with a turn that is cut
