@@ -1037,10 +1037,9 @@ class ControlLoop:
         self._recent.append(self.odometry.pose)
         commanded = abs(twist.linear) < STUCK_SPEED and abs(twist.angular) < STUCK_TURN
         # Standing is what the command says, or what the wheels did: creeping and twitching from
-        # side to side on the spot is standing too (warehouse-8 moved, episode 0: from 64 s in a
-        # 0.4 m gap between the moved pallet and a pillar, the turn rate's sign changing every few
-        # cycles, so the count never reached STUCK_CYCLES; seed 1's obstacles 10 faced dock-a's
-        # pillar so for 100 s).
+        # side to side on the spot is standing too (seed 1's warehouse-8 obstacles 10 faced dock-a's
+        # pillar for 100 s at 0.01 m/s, the turn rate's sign changing every few cycles, so the count
+        # never reached STUCK_CYCLES; so did moved 0 before a too-narrow gap, on 49654bb).
         # Only for a policy that wants to get somewhere: a turn in place that the field cuts to
         # slivers has its own ways out (make_room, goal_turn's long way round), and the recovery's
         # back-off every 10 s took them away (warehouse-4 obstacles episode 9, turning beside a box
