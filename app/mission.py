@@ -836,8 +836,7 @@ class ControlLoop:
                 # pallet and a pillar, 3.8 m from its goal). Not for the last GOAL_PLAN_M: a goal
                 # beside a wall is never on a clear line, and the carrot drew the robot aside and
                 # back 0.5 m from its goal until the time-out (warehouse-4 base episode 9).
-                far = away > GOAL_PLAN_M
-                to = self._planned(pose, goal.x, goal.y) if far else (goal.x, goal.y)
+                to = self._planned(pose, goal.x, goal.y) if away > GOAL_PLAN_M else (goal.x, goal.y)
                 drive = drive_to(pose, *to, self.exit_search.cfg, speed=0.25)
                 if (away <= GOAL_SETTLE_M and drive.linear == 0.0 and drive.angular != 0.0
                         and not self._may_turn_in_place(drive)):
