@@ -82,6 +82,8 @@ VANTAGE_SLACK_S = 15.0  # ... and given up (look from where the robot stands) wh
 #                        long plus the way at half the seek speed (30 s gave up a 6 m one under way)
 VANTAGE_NARROW_M = 4.0  # ... and, where the room is narrower than this across the way there, on its
 #                         middle line (warehouse-8's 3 m aisle: see _new_vantage)
+BEEN_STEP_M = 0.5  # the way driven in a room is kept as points this far apart (vantage points keep
+#                    away from it: the scanner looked from there too)
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 DOOR_REPLAN_S = 2.0  # a door plan in use is renewed this often (the far side comes into view) ...
 DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
@@ -175,6 +177,7 @@ class ControlLoop:
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
         self._vantage_deadline = 0.0
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
+        self._been: list[tuple[float, float]] = []  # where it drove in this room, every BEEN_STEP_M
         self._in_passage: bool | None = None  # the last scan shows a doorway-wide passage around the robot
         self._near: tuple[int, FloatArray] | None = None  # (scan number, its echoes within 2 m)
         self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
@@ -287,6 +290,8 @@ class ControlLoop:
         self._in_next = 0
         self._vantage = None
         self._looked = []
+        if not again:
+            self._been = []
         self._transit_reached = False
         self._goal_backed = 0.0
         self._clear_settling()
@@ -346,7 +351,12 @@ class ControlLoop:
                 continue  # back out through the doorway it came by (seen or not as an opening)
             if any(through(pose, probe, o) for o in self.openings.openings):
                 continue  # out through a doorway (the one it came by, too): not this room
-            score = min(math.hypot(x - lx, y - ly) for lx, ly in self._looked)
+            # Far from where it scanned in place and from the way it drove: the scanner saw the room
+            # from there as well. Scans in place alone let warehouse-8 obstacles episode 9 walk the
+            # yard's north half for 600 s: the way down the middle was never counted, so the
+            # north-east corner beat the south-east one, from where the wash doorway (hidden
+            # behind a box from everywhere north) shows.
+            score = min(math.hypot(x - lx, y - ly) for lx, ly in self._looked + self._been)
             if score > best_score:
                 best, best_score = (x, y), score
         if best is None:
@@ -616,6 +626,8 @@ class ControlLoop:
         self._reset_faults(now, wheels.fault)
         pose = self.odometry.update(wheels)
         timings["drive_in"] = (time.perf_counter() - t_drive) * 1e3
+        if not self._been or math.hypot(pose.x - self._been[-1][0], pose.y - self._been[-1][1]) >= BEEN_STEP_M:
+            self._been.append((pose.x, pose.y))
         t_open = time.perf_counter()
         self._observe_openings(pose)
         timings["openings"] = (time.perf_counter() - t_open) * 1e3
