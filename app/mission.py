@@ -626,7 +626,8 @@ class ControlLoop:
         self._reset_faults(now, wheels.fault)
         pose = self.odometry.update(wheels)
         timings["drive_in"] = (time.perf_counter() - t_drive) * 1e3
-        if not self._been or math.hypot(pose.x - self._been[-1][0], pose.y - self._been[-1][1]) >= BEEN_STEP_M:
+        last = self._been[-1] if self._been else None
+        if last is None or math.hypot(pose.x - last[0], pose.y - last[1]) >= BEEN_STEP_M:
             self._been.append((pose.x, pose.y))
         t_open = time.perf_counter()
         self._observe_openings(pose)

@@ -4,7 +4,7 @@ loadfile, so the long replays run side by side in CI)."""
 
 from __future__ import annotations
 
-from collections.abc import MutableMapping
+from collections.abc import MutableMapping, Sequence
 from typing import Any
 
 import structlog
@@ -17,12 +17,17 @@ from hal.sim.geometry import Pose2D
 
 
 def replay_episode(
-    world: str, index: int, *, max_time_s: float, variant: str = "base"
+    world: str, index: int, *, max_time_s: float, variant: str = "base",
+    planned_with: Sequence[str] | None = None,
 ) -> tuple[Episode, MissionResult, list[MutableMapping[str, Any]]]:
     """An episode of `roomnav eval missions` (seed 0; a base one as planned with variants base and
-    obstacles, another variant's as planned with that variant alone: as the evaluations that found
-    the case), run alone: (episode, result, captured log events)."""
-    variants = ["base", "obstacles"] if variant == "base" else [variant]
+    obstacles, another variant's as planned with that variant alone, unless ``planned_with`` names
+    the variants evaluated together: the start poses depend on them), run alone: (episode, result,
+    captured log events)."""
+    if planned_with is not None:
+        variants = list(planned_with)
+    else:
+        variants = ["base", "obstacles"] if variant == "base" else [variant]
     ep = next(e for e in plan_episodes(world, variants, index + 1, 0)
               if e.index == index and e.variant == variant)
     map_dir = demo_map_dir(world)
