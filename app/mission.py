@@ -732,7 +732,7 @@ class ControlLoop:
 
     def _twist_for(self, cmd: NavCommand, match: MatchResult | None, extras: Any) -> Twist:
         if cmd.mode is Mode.STOP:
-            self._stuck = 0
+            self._stuck, self._stalled = 0, False
             self._recent.clear()  # standing on purpose is no stall
             return cmd.twist if cmd.twist is not None else Twist()
         desired = self._policy_twist(cmd, match, extras)
@@ -1057,9 +1057,8 @@ class ControlLoop:
         # back-off every 10 s took them away (warehouse-4 obstacles episode 9, turning beside a box
         # in the dock, lost its goal).
         wheels = not commanded and abs(desired.linear) >= STUCK_SPEED and stalled(self._recent, STUCK_CYCLES)
-        before = self._stuck
-        self._stuck = next_stuck_count(before, wants=wants, standing=commanded or wheels)
-        self._stalled = self._stuck > 0 and (wheels or (before > 0 and self._stalled))
+        self._stuck = next_stuck_count(self._stuck, wants=wants, standing=commanded or wheels)
+        self._stalled = self._stuck > 0 and (wheels or self._stalled)
         if (self._stuck == STUCK_CYCLES and not self._stalled and self._target_kind == "goal"
                 and self._goal_est is not None):
             # Held standing by avoidance: the estimate is behind an obstacle or outside the room, a

@@ -662,7 +662,7 @@ class Navigator:
     def room_known(self) -> bool:
         if self._run_room is None or self._run_len < self.cfg.classify_cycles:
             return False
-        return self._because(f"belief: {self._run_room} (p={self._run_p:.2f}) for {self._run_len} cycles")
+        return self._because(self._run_text())
 
     def path_found(self) -> bool:
         plan = self._plan_for(self._plan_from())
@@ -727,8 +727,7 @@ class Navigator:
             return False
         where = f"{self._target.name}" if self._target is not None else "the plan"
         door = ", no doorway passed" if gated else ""
-        run = f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles"
-        return self._because(f"{run}, off {where}{door}")
+        return self._because(f"{self._run_text()}, off {where}{door}")
 
     def _ahead_of_the_plan(self, room: str) -> bool:
         """The belief names the room the transit sought leads to, for room_change_cycles: the robot
@@ -741,8 +740,10 @@ class Navigator:
         if (target is None or target.kind != "transit" or room == target.room
                 or self._run_len < self.cfg.room_change_cycles):
             return False
-        run = f"belief: {room} (p={self._run_p:.2f}) for {self._run_len} cycles"
-        return self._because(f"{run}, ahead of {target.name}")
+        return self._because(f"{self._run_text()}, ahead of {target.name}")
+
+    def _run_text(self) -> str:
+        return f"belief: {self._run_room} (p={self._run_p:.2f}) for {self._run_len} cycles"
 
     def doorway_blocked(self) -> bool:
         report = self._report()
