@@ -43,7 +43,8 @@ class SeekConfig:
     arrive_m: float = 0.3  # at the approach point within this
     face_tol_rad: float = 0.12  # facing the opening within this
     look_s: float = 1.5  # hold still and match this long at each opening
-    go_timeout_s: float = 30.0  # an approach point not reached in this long is crossed off
+    go_timeout_s: float = 30.0  # an approach point not come closer to in this long is crossed off
+    go_progress_m: float = 0.25  # ... "closer": by this much more than its nearest yet
     pass_speed_m_s: float = 0.3  # speed along the doorway's axis while passing through it
     carrot_m: float = 1.2  # passing: steer for the point this far ahead on the doorway's axis
     line_up_m: float = 0.1  # enter a doorway only this close to its axis ...
@@ -94,6 +95,7 @@ class ExitSearch:
         self._current: int | None = None
         self._phase = SeekPhase.GO
         self._since = 0.0
+        self._nearest = math.inf  # GO: the nearest the robot has come to the approach point
         self.visited: list[int] = []
 
     def reset(self) -> None:
@@ -111,10 +113,16 @@ class ExitSearch:
             opening = candidates[0]
             self._current = opening.id
             self._phase = SeekPhase.GO
-            self._since = now
+            self._since, self._nearest = now, math.inf
         ax, ay = opening.approach_point(memory.cfg.approach_m)
         if self._phase is SeekPhase.GO:
-            if math.hypot(ax - pose.x, ay - pose.y) <= cfg.arrive_m:
+            away = math.hypot(ax - pose.x, ay - pose.y)
+            if away < self._nearest - cfg.go_progress_m:
+                # Timed from the last progress, not from the start: a fixed 30 s crossed off
+                # warehouse-8's archive doorway 1.8 m short of its approach point, after a 10 m
+                # drive round storage's racks (obstacles episode 2, lost at 600 s).
+                self._since, self._nearest = now, away
+            if away <= cfg.arrive_m:
                 self._phase, self._since = SeekPhase.FACE, now
             elif now - self._since > cfg.go_timeout_s:
                 return self._cross_off(now, pose, memory, opening)

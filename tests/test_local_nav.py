@@ -251,6 +251,30 @@ def test_exit_search_goes_faces_looks_and_crosses_off_each_candidate() -> None:
     assert abs(wrap(o.facing_yaw - pose.yaw)) <= cfg.face_tol_rad + 0.05
 
 
+def test_a_far_approach_point_is_kept_while_the_robot_comes_closer_and_crossed_off_when_it_stands() -> None:
+    """The GO phase's time-out counts from the last progress: a 15 m drive at cruise speed (43 s)
+    reaches the approach point; held standing, the opening is crossed off after go_timeout_s."""
+    cfg = SeekConfig()
+    far = Opening(17.5, 0.0, 1.0, 0.0, 1.2)  # approach point (16, 0)
+    mem = OpeningMemory(OpeningConfig(min_sightings=1))
+    mem.add([far])
+    search, pose, t = ExitSearch(cfg), OdomPose(1.0, 0.0, 0.0), 0.0
+    cmd = search.update(t, pose, mem)
+    while cmd is not None and cmd.phase is SeekPhase.GO and t < 120.0:
+        pose = step(pose, cmd.twist)
+        t += 0.1
+        cmd = search.update(t, pose, mem)
+    assert t > cfg.go_timeout_s and cmd is not None and cmd.phase is not SeekPhase.GO, (t, cmd)
+    assert search.visited == []
+
+    mem = OpeningMemory(OpeningConfig(min_sightings=1))
+    mem.add([far])
+    search, pose, t = ExitSearch(cfg), OdomPose(1.0, 0.0, 0.0), 0.0
+    while t < 120.0 and search.update(t, pose, mem) is not None:
+        t += 0.1  # the robot does not move (an obstacle in the way)
+    assert len(search.visited) == 1 and cfg.go_timeout_s < t < cfg.go_timeout_s + 1.0
+
+
 def test_door_pass_lines_up_on_the_axis_before_entering_and_ends_beyond_the_door() -> None:
     o = Opening(6.05, 2.6, 1.0, 0.0, 1.2)
     door_pass = DoorPass(o, 1.5, SeekConfig())
