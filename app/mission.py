@@ -334,6 +334,14 @@ class ControlLoop:
         headings = np.radians(np.arange(-135.0, 136.0, 10.0))
         free = corridor_free(pts, headings, self.cfg.safety.footprint.half_width_m + 0.1,
                              self.cfg.safety.footprint.front_m)
+        # Far from where it looked. Doorways are the scanner's to find, and it looked all round on
+        # the way too: scans in place alone let warehouse-8 obstacles episode 9 walk the yard's
+        # north half for 600 s (the way down its middle never counted, so the north-east corner
+        # beat the south-east one, from where the wash doorway, hidden behind a box from the north,
+        # shows). A goal view is the camera's, which sees all round in the scans in place only:
+        # counting the way there took warehouse-8 obstacles 11's vantage points from dock-b's
+        # middle, where its goal is, to the corners (535 s; 241 s without).
+        looked = self._looked + self._been if self._target_kind == "transit" else self._looked
         best, best_score = None, 0.0
         for h, f in zip(headings, free, strict=True):
             d = min(float(f) - 0.6, VANTAGE_STEP_M)
@@ -351,12 +359,7 @@ class ControlLoop:
                 continue  # back out through the doorway it came by (seen or not as an opening)
             if any(through(pose, probe, o) for o in self.openings.openings):
                 continue  # out through a doorway (the one it came by, too): not this room
-            # Far from where it scanned in place and from the way it drove: the scanner saw the room
-            # from there as well. Scans in place alone let warehouse-8 obstacles episode 9 walk the
-            # yard's north half for 600 s: the way down the middle was never counted, so the
-            # north-east corner beat the south-east one, from where the wash doorway (hidden
-            # behind a box from everywhere north) shows.
-            score = min(math.hypot(x - lx, y - ly) for lx, ly in self._looked + self._been)
+            score = min(math.hypot(x - lx, y - ly) for lx, ly in looked)
             if score > best_score:
                 best, best_score = (x, y), score
         if best is None:
