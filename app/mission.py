@@ -84,6 +84,7 @@ VANTAGE_NARROW_M = 4.0  # ... and, where the room is narrower than this across t
 #                         middle line (warehouse-8's 3 m aisle: see _new_vantage)
 BEEN_STEP_M = 0.5  # the way driven in a room is kept as points this far apart (vantage points keep
 #                    away from it: the scanner looked from there too)
+BEEN_MAX = 2000  # ... the latest this many of them
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 DOOR_REPLAN_S = 2.0  # a door plan in use is renewed this often (the far side comes into view) ...
 DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
@@ -177,7 +178,8 @@ class ControlLoop:
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
         self._vantage_deadline = 0.0
         self._looked: list[tuple[float, float]] = []  # where full scans found nothing
-        self._been: list[tuple[float, float]] = []  # where it drove in this room, every BEEN_STEP_M
+        # where it drove in this room, every BEEN_STEP_M (the latest BEEN_MAX: 1 km)
+        self._been: deque[tuple[float, float]] = deque(maxlen=BEEN_MAX)
         self._in_passage: bool | None = None  # the last scan shows a doorway-wide passage around the robot
         self._near: tuple[int, FloatArray] | None = None  # (scan number, its echoes within 2 m)
         self._in_next = 0  # consecutive estimates putting the robot in the edge's next room
@@ -291,7 +293,7 @@ class ControlLoop:
         self._vantage = None
         self._looked = []
         if not again:
-            self._been = []
+            self._been.clear()
         self._transit_reached = False
         self._goal_backed = 0.0
         self._clear_settling()
@@ -341,7 +343,7 @@ class ControlLoop:
         # shows). A goal view is the camera's, which sees all round in the scans in place only:
         # counting the way there took warehouse-8 obstacles 11's vantage points from dock-b's
         # middle, where its goal is, to the corners (535 s; 241 s without).
-        looked = self._looked + self._been if self._target_kind == "transit" else self._looked
+        looked = [*self._looked, *self._been] if self._target_kind == "transit" else self._looked
         best, best_score = None, 0.0
         for h, f in zip(headings, free, strict=True):
             d = min(float(f) - 0.6, VANTAGE_STEP_M)
