@@ -578,6 +578,7 @@ class ControlLoop:
             exhausted=search.action is SearchAction.INIT_ROTATE and not self._new_vantage(now),
             reached_by=reached_by if reached else "",
             blocked=self._blocked_text(target),
+            passing=self._passing is not None,
         )
         return report, match, (decision, search)
 

@@ -89,6 +89,7 @@ class TargetReport:
     exhausted: bool = False
     reached_by: str = ""  # which rule said reached (logged with the transition)
     blocked: str = ""  # transit: why its doorway cannot be passed (the navigator routes around it)
+    passing: bool = False  # transit: a doorway pass is under way (the leg time-out waits for its end)
 
 
 @dataclass(frozen=True, slots=True)
@@ -295,7 +296,8 @@ TRANSITIONS: Final[list[dict[str, Any]]] = [
      "doc": "the policy cannot pass the edge's doorway, and another way exists: Dijkstra without that edge"},
     {"trigger": "target_lost", "source": ["seek_transit", "approach_goal"], "dest": "lost",
      "conditions": ["target_missing"],
-     "doc": "the policy's search found nothing, or navigator.leg_timeout_s passed"},
+     "doc": "the policy's search found nothing, or navigator.leg_timeout_s passed (and no doorway pass "
+            "is under way)"},
     {"trigger": "next_edge", "source": "reached", "dest": "seek_transit", "conditions": ["edges_left"],
      "doc": "the next edge of the plan"},
     {"trigger": "last_edge", "source": "reached", "dest": "approach_goal", "conditions": ["plan_done"],
@@ -762,7 +764,12 @@ class Navigator:
         name = self._target.name if self._target is not None else "target"
         if report is not None and report.exhausted:
             return self._because(f"policy: search found no {name}")
-        if self._leg_s >= self.cfg.leg_timeout_s - _EPS:
+        # Not in the middle of a doorway pass (it has its own time-out, and it ends in the next room
+        # or is abandoned): warehouse-4 obstacles 14's leg ran out 0.3 m before the end of its pass
+        # through the dock-storage doorway, and the look round that followed turned the robot in
+        # the doorway until it stood wedged against the jamb and the box beside it, to 400 s.
+        passing = report is not None and report.passing
+        if self._leg_s >= self.cfg.leg_timeout_s - _EPS and not passing:
             return self._because(f"{name} not reached in {self._leg_s:.0f} s")
         return False
 

@@ -788,6 +788,24 @@ def test_the_leg_time_out_pauses_while_the_interlock_holds_the_robot() -> None:
     assert [r for r in sim.nav.history if r.dest == "lost"][-1].reason == "dock->aisle not reached in 30 s"
 
 
+def test_the_leg_time_out_waits_for_a_doorway_pass_under_way() -> None:
+    """A leg that runs out mid-pass is not lost in the doorway (a look round there turns the robot
+    against the jambs): the time-out fires once the pass is over."""
+    sim = Sim()
+    sim.to_seek("dock")
+    for _ in range(6):
+        sim.tick(dt=5.0, estimate=estimate("dock"))  # 30 s on the leg, seeking
+    assert sim.state == "init_rotate"
+    sim = Sim()
+    sim.to_seek("dock")
+    for _ in range(8):  # 40 s on the leg, passing a doorway (a slow pass, or one begun late)
+        sim.tick(dt=5.0, estimate=estimate("dock"), target=sim.report(m_s=0.3, identified=True, passing=True))
+    assert sim.state == "seek_transit"
+    sim.tick(estimate=estimate("dock"), target=sim.report(m_s=0.3, identified=True))  # the pass abandoned
+    assert sim.state == "init_rotate"
+    assert [r for r in sim.nav.history if r.dest == "lost"][-1].reason == "dock->aisle not reached in 40 s"
+
+
 def test_init_rotate_ends_on_time_without_odometry_and_counts_turns_across_the_wrap() -> None:
     sim = Sim()
     sim.to_init_rotate()
