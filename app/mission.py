@@ -373,6 +373,12 @@ class ControlLoop:
         log.info("search_vantage", x=round(best[0], 2), y=round(best[1], 2), looked=len(self._looked))
         return True
 
+    def _note_way(self, pose: OdomPose) -> None:
+        """Keep the way driven in this room, a point every BEEN_STEP_M (for _new_vantage)."""
+        last = self._been[-1] if self._been else None
+        if last is None or math.hypot(pose.x - last[0], pose.y - last[1]) >= BEEN_STEP_M:
+            self._been.append((pose.x, pose.y))
+
     def _looking_back(self, pose: OdomPose) -> bool:
         """The camera faces the doorway the robot entered this room by, from near it: RoomNet sees
         the room behind that doorway (a search turn in session 6's episode 15 looked back into the
@@ -632,9 +638,7 @@ class ControlLoop:
         self._reset_faults(now, wheels.fault)
         pose = self.odometry.update(wheels)
         timings["drive_in"] = (time.perf_counter() - t_drive) * 1e3
-        last = self._been[-1] if self._been else None
-        if last is None or math.hypot(pose.x - last[0], pose.y - last[1]) >= BEEN_STEP_M:
-            self._been.append((pose.x, pose.y))
+        self._note_way(pose)
         t_open = time.perf_counter()
         self._observe_openings(pose)
         timings["openings"] = (time.perf_counter() - t_open) * 1e3

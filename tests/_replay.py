@@ -24,10 +24,8 @@ def replay_episode(
     obstacles, another variant's as planned with that variant alone, unless ``planned_with`` names
     the variants evaluated together: the start poses depend on them), run alone: (episode, result,
     captured log events)."""
-    if planned_with is not None:
-        variants = list(planned_with)
-    else:
-        variants = ["base", "obstacles"] if variant == "base" else [variant]
+    default = ["base", "obstacles"] if variant == "base" else [variant]
+    variants = list(planned_with) if planned_with is not None else default
     ep = next(e for e in plan_episodes(world, variants, index + 1, 0)
               if e.index == index and e.variant == variant)
     map_dir = demo_map_dir(world)
