@@ -122,12 +122,24 @@ def plan_episodes(
 ) -> list[Episode]:
     """Start poses and goal views for every method and variant; the same (start, goal) pairs in
     each, so that the variants differ only in the scene and the methods only in the method."""
+    from app.config import load_config
+    from hal.sim.geometry import Pose2D
     from hal.sim.simulator import Simulator
     from hal.sim.world import load_world
 
     out: list[Episode] = []
     # a start pose must be free in every scene variant (boxes stand elsewhere in "obstacles")
     scenes = [load_world(world).with_variant(v) for v in variants if v != "base"]
+    cfg = load_config(None)
+    ahead = cfg.safety.footprint.scanner_x_m + cfg.policy.avoidance.field_front_m / 2
+    field = (cfg.policy.avoidance.field_front_m, 2 * cfg.policy.avoidance.field_half_width_m)
+
+    def field_free(px: float, py: float, yaw: float) -> bool:
+        """The protective field clear at the start: a box in it holds the interlock's stop, and no
+        turn is allowed (warehouse-4 obstacles, seed 1, episode 17 stood 400 s 0.74 m before one)."""
+        centre = Pose2D(px + ahead * math.cos(yaw), py + ahead * math.sin(yaw), yaw)
+        return all(w.footprint_free(centre, *field) for w in (sim.world, *scenes))
+
     with Simulator(world) as sim:
         rooms = [r.name for r in sim.world.rooms]
         rng = np.random.default_rng(seed)
@@ -149,6 +161,13 @@ def plan_episodes(
                     break
                 sx, sy = x + rng.uniform(-2.0, 2.0), y + rng.uniform(-2.0, 2.0)
             yaw = float(rng.uniform(-math.pi, math.pi))
+            # another heading where the field is not clear, from the episode's own generator: the
+            # episodes after it keep the start poses and goals they had
+            turn = np.random.default_rng([seed, k])
+            for _ in range(50):
+                if field_free(sx, sy, yaw):
+                    break
+                yaw = float(turn.uniform(-math.pi, math.pi))
             pairs.append((k, int(rng.integers(1 << 30)), start_room, goal_room, (sx, sy, yaw)))
     for method in methods:
         for variant in variants:

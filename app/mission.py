@@ -86,8 +86,10 @@ BEEN_STEP_M = 0.5  # the way driven in a room is kept as points this far apart (
 #                    away from it: the scanner looked from there too)
 BEEN_MAX = 2000  # ... the latest this many of them
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
-DOOR_REPLAN_S = 2.0  # a door plan in use is renewed this often (the far side comes into view) ...
+DOOR_REPLAN_S = 2.0  # a door plan in use is looked at this often (the far side comes into view) ...
 DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
+DOOR_MOVED_M = 0.05  # a door plan is kept while the robot moved this far along it since the last look ...
+DOOR_TURNED_RAD = 0.1  # ... or turned this far (a turn in place of the plan's)
 PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
 BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its doorway is blocked (route
 #                    around it); counted over the mission, not the leg: in warehouse-4's obstacle
@@ -173,7 +175,9 @@ class ControlLoop:
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
         self._passing_since = 0.0
         # (opening id, its path or None where none was found, when planned): the door plan
+        # the opening planned for, its door plan, and when it was planned or last kept (_door_kept) ...
         self._door: tuple[int, DoorPath | None, float] | None = None
+        self._door_pose = (math.nan, math.nan, math.nan)  # ... and where the robot stood then
         self.door_cfg = DoorPlanConfig()
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
         self._vantage_deadline = 0.0
@@ -949,7 +953,7 @@ class ControlLoop:
         _, path, at = self._door
         if path is not None:
             twist = path.twist(pose.x, pose.y, pose.yaw)
-            if twist is not None and self._now - at < DOOR_REPLAN_S:
+            if twist is not None and (self._now - at < DOOR_REPLAN_S or self._door_kept(o.id, pose, path)):
                 return twist
             if self._now - at < DOOR_RETRY_S / 4:
                 return Twist()  # off a path just planned: stand a moment, not plan every tick
@@ -957,8 +961,28 @@ class ControlLoop:
             return None
         path = self._plan_door(pose, o)
         self._door = (o.id, path, self._now)
+        self._door_pose = (pose.x, pose.y, pose.yaw)
         twist = path.twist(pose.x, pose.y, pose.yaw) if path is not None else None
         return twist if twist is not None else Twist()
+
+    def _door_kept(self, opening: int, pose: OdomPose, path: DoorPath) -> bool:
+        """Every DOOR_REPLAN_S: the door plan in use is kept while the robot moved along it since
+        the last look and the rest of it is clear of the echoes seen now (the doorway's far side
+        comes into view as the robot goes); else it is planned again from where the robot stands.
+        (Renewed at every look, each plan from a pose a little further on began another manoeuvre:
+        warehouse-4 obstacles seed 1 episode 0 stood 40 s a metre before the half-blocked
+        dock-storage doorway, forward, back and turning both ways, on 20 plans.)"""
+        x, y, yaw = self._door_pose
+        turned = abs(wrap(pose.yaw - yaw))
+        if math.hypot(pose.x - x, pose.y - y) <= DOOR_MOVED_M and turned <= DOOR_TURNED_RAD:
+            return False  # (stopped on it: the interlock or the guard refuses its next motion)
+        echoes = Echoes(self._door_points(pose), self.cfg.safety.footprint, self.cfg.policy.avoidance,
+                        self.door_cfg, turning_radius(self.cfg.safety))
+        if not echoes.free_many(np.array(path.poses[path.i:]), echoes.pts).all():
+            return False
+        self._door = (opening, path, self._now)
+        self._door_pose = (pose.x, pose.y, pose.yaw)
+        return True
 
     def _door_points(self, pose: OdomPose) -> FloatArray:
         """The scan's echoes within 4 m and the remembered rear, odometry frame."""

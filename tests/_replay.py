@@ -18,15 +18,15 @@ from hal.sim.geometry import Pose2D
 
 def replay_episode(
     world: str, index: int, *, max_time_s: float, variant: str = "base",
-    planned_with: Sequence[str] | None = None,
+    planned_with: Sequence[str] | None = None, seed: int = 0,
 ) -> tuple[Episode, MissionResult, list[MutableMapping[str, Any]]]:
-    """An episode of `roomnav eval missions` (seed 0; a base one as planned with variants base and
-    obstacles, another variant's as planned with that variant alone, unless ``planned_with`` names
-    the variants evaluated together: the start poses depend on them), run alone: (episode, result,
-    captured log events)."""
+    """An episode of `roomnav eval missions` (``seed`` is its ``--seed``; a base one as planned
+    with variants base and obstacles, another variant's as planned with that variant alone, unless
+    ``planned_with`` names the variants evaluated together: the start poses depend on them), run
+    alone: (episode, result, captured log events)."""
     default = ["base", "obstacles"] if variant == "base" else [variant]
     variants = list(planned_with) if planned_with is not None else default
-    ep = next(e for e in plan_episodes(world, variants, index + 1, 0)
+    ep = next(e for e in plan_episodes(world, variants, index + 1, seed)
               if e.index == index and e.variant == variant)
     map_dir = demo_map_dir(world)
     cfg = load_config(map_dir / "roomnav.toml" if (map_dir / "roomnav.toml").is_file() else None)

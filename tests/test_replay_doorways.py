@@ -18,3 +18,21 @@ def test_through_a_half_blocked_doorway_by_the_door_plan() -> None:
     reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
     assert any("dock->storage" in r for r in reached), reached
     assert result.success and result.collisions == 0, (result.final_state, result.reason)
+
+
+@pytest.mark.slow
+def test_a_door_plan_in_use_is_kept_while_the_robot_goes_along_it() -> None:
+    """warehouse-4 obstacles, seed 1, episode 0 (storage -> office), as the evaluation plans it
+    (base and obstacles): from the storage side of the same doorway, the plan was renewed every
+    2 s from wherever the robot stood, each plan began another manoeuvre (forward, back, turns
+    both ways), and the robot stood a metre before the doorway for 40 s on 20 plans until the
+    leg's time-out. A plan is now kept while the robot moves along it and the rest of it stays
+    clear of the echoes."""
+    ep, result, logs = replay_episode("warehouse-4", 0, max_time_s=215.0, variant="obstacles",
+                                      planned_with=("base", "obstacles"), seed=1)
+    assert (ep.start_room, ep.goal_room) == ("storage", "office")
+    plans = [e for e in logs if e["event"] == "door_plan"]
+    assert 0 < len(plans) <= 5, [(e["opening"], e["poses"]) for e in plans]
+    reached = [e["reason"] for e in logs if e["event"] == "nav_transition" and e["dest"] == "reached"]
+    assert any("storage->dock" in r for r in reached), reached
+    assert result.collisions == 0
