@@ -174,8 +174,8 @@ class ControlLoop:
         self._exit: ExitCommand | None = None
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
         self._passing_since = 0.0
-        # (opening id, its path or None where none was found, when planned): the door plan
-        # the opening planned for, its door plan, and when it was planned or last kept (_door_kept) ...
+        # the door plan: the opening planned for, its path (None where none was found), and when it
+        # was planned or last kept (_door_kept) ...
         self._door: tuple[int, DoorPath | None, float] | None = None
         self._door_pose = (math.nan, math.nan, math.nan)  # ... and where the robot stood then
         self.door_cfg = DoorPlanConfig()
