@@ -88,7 +88,7 @@ BEEN_MAX = 2000  # ... the latest this many of them
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 DOOR_REPLAN_S = 2.0  # a door plan in use is looked at this often (the far side comes into view) ...
 DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
-DOOR_MOVED_M = 0.05  # a door plan is kept while the robot moved this far along it since the last look ...
+DOOR_MOVED_M = 0.05  # a door plan is kept while the robot moved this far since the last look ...
 DOOR_TURNED_RAD = 0.1  # ... or turned this far (a turn in place of the plan's)
 PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
 BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its doorway is blocked (route
@@ -174,10 +174,9 @@ class ControlLoop:
         self._exit: ExitCommand | None = None
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
         self._passing_since = 0.0
-        # the door plan: the opening planned for, its path (None where none was found), and when it
-        # was planned or last kept (_door_kept) ...
-        self._door: tuple[int, DoorPath | None, float] | None = None
-        self._door_pose = (math.nan, math.nan, math.nan)  # ... and where the robot stood then
+        # the door plan: the opening planned for, its path (None where none was found), and when
+        # and where (x, y, yaw) it was planned or last kept (_door_kept)
+        self._door: tuple[int, DoorPath | None, float, tuple[float, float, float]] | None = None
         self.door_cfg = DoorPlanConfig()
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
         self._vantage_deadline = 0.0
@@ -949,8 +948,8 @@ class ControlLoop:
             if self._axis_clear(pose, o):
                 self._axis_seen = (o.id, self._now)
                 return None
-            self._door = (o.id, None, -math.inf)
-        _, path, at = self._door
+            self._door = (o.id, None, -math.inf, (math.nan, math.nan, math.nan))
+        _, path, at, _ = self._door
         if path is not None:
             twist = path.twist(pose.x, pose.y, pose.yaw)
             if twist is not None and (self._now - at < DOOR_REPLAN_S or self._door_kept(o.id, pose, path)):
@@ -960,19 +959,19 @@ class ControlLoop:
         elif self._now - at < DOOR_RETRY_S:
             return None
         path = self._plan_door(pose, o)
-        self._door = (o.id, path, self._now)
-        self._door_pose = (pose.x, pose.y, pose.yaw)
+        self._door = (o.id, path, self._now, (pose.x, pose.y, pose.yaw))
         twist = path.twist(pose.x, pose.y, pose.yaw) if path is not None else None
         return twist if twist is not None else Twist()
 
     def _door_kept(self, opening: int, pose: OdomPose, path: DoorPath) -> bool:
-        """Every DOOR_REPLAN_S: the door plan in use is kept while the robot moved along it since
+        """Every DOOR_REPLAN_S: the door plan in use is kept while the robot has moved since
         the last look and the rest of it is clear of the echoes seen now (the doorway's far side
         comes into view as the robot goes); else it is planned again from where the robot stands.
         (Renewed at every look, each plan from a pose a little further on began another manoeuvre:
         warehouse-4 obstacles seed 1 episode 0 stood 40 s a metre before the half-blocked
         dock-storage doorway, forward, back and turning both ways, on 20 plans.)"""
-        x, y, yaw = self._door_pose
+        assert self._door is not None
+        x, y, yaw = self._door[3]
         turned = abs(wrap(pose.yaw - yaw))
         if math.hypot(pose.x - x, pose.y - y) <= DOOR_MOVED_M and turned <= DOOR_TURNED_RAD:
             return False  # (stopped on it: the interlock or the guard refuses its next motion)
@@ -980,8 +979,7 @@ class ControlLoop:
                         self.door_cfg, turning_radius(self.cfg.safety))
         if not echoes.free_many(np.array(path.poses[path.i:]), echoes.pts).all():
             return False
-        self._door = (opening, path, self._now)
-        self._door_pose = (pose.x, pose.y, pose.yaw)
+        self._door = (opening, path, self._now, (pose.x, pose.y, pose.yaw))
         return True
 
     def _door_points(self, pose: OdomPose) -> FloatArray:
