@@ -75,14 +75,9 @@ class AvoidanceResult:
     heading_rad: float  # the direction steered for (theta_d when its corridor is open)
 
 
-def scan_points(
-    scan: Scan, footprint: FootprintConfig, range_m: float = math.inf, thin: int = 1
-) -> FloatArray:
-    """(n, 2) echo points in the axle frame, within ``range_m`` of the scanner.
-
-    ``thin`` > 1 keeps only the nearest echo of each ``thin`` neighbouring beams: the obstacle
-    nearest in each sector survives, so thinning never opens a gap a 0.5 m robot could use.
-    """
+def thinned_beams(scan: Scan, thin: int = 1) -> tuple[FloatArray, FloatArray]:
+    """(angles, ranges) of the scan's beams, no echo as inf; ``thin`` > 1 keeps only the nearest
+    of each ``thin`` neighbouring beams (at its own angle)."""
     r = np.where(np.isfinite(scan.ranges) & (scan.ranges > NO_ECHO_M), scan.ranges, np.inf)
     a = scan.angles
     if thin > 1:
@@ -91,6 +86,18 @@ def scan_points(
         pick = np.arange(0, n, thin) + groups.argmin(axis=1)
         pick = np.concatenate((pick, np.arange(n, r.shape[0])))
         r, a = r[pick], a[pick]
+    return a, r
+
+
+def scan_points(
+    scan: Scan, footprint: FootprintConfig, range_m: float = math.inf, thin: int = 1
+) -> FloatArray:
+    """(n, 2) echo points in the axle frame, within ``range_m`` of the scanner.
+
+    ``thin`` > 1 keeps only the nearest echo of each ``thin`` neighbouring beams: the obstacle
+    nearest in each sector survives, so thinning never opens a gap a 0.5 m robot could use.
+    """
+    a, r = thinned_beams(scan, thin)
     ok = r < min(range_m, MAX_ECHO_M)
     a, rr = a[ok], r[ok]
     return np.column_stack((footprint.scanner_x_m + rr * np.cos(a), rr * np.sin(a)))

@@ -20,7 +20,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -39,7 +39,7 @@ from app.odometry import OdomPose, WheelOdometry, wrap
 from app.openings import Opening, OpeningMemory, across_centre, find_openings, in_passage, through
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
-from app.rear_memory import RearMemory, motion_clear
+from app.rear_memory import RearMemory, motion_clear, reverse_seen
 from app.safety import SafetyInterlock, SafetyState, turning_radius
 from app.seek import DoorPass, ExitCommand, ExitSearch, SeekConfig, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
@@ -88,8 +88,8 @@ BEEN_MAX = 2000  # ... the latest this many of them
 ARRIVED_CYCLES = 30  # 3 s of RoomNet in the plan's next room: the transit is reached
 DOOR_REPLAN_S = 2.0  # a door plan in use is looked at this often (the far side comes into view) ...
 DOOR_RETRY_S = 2.0  # ... and a failed one tried again after this
-DOOR_MOVED_M = 0.05  # a door plan is kept while the robot moved this far since the last look ...
-DOOR_TURNED_RAD = 0.1  # ... or turned this far (a turn in place of the plan's)
+DOOR_MOVED_M = 0.05  # a turn or reverse of a door plan is under way: the robot moved this far since ...
+DOOR_TURNED_RAD = 0.1  # ... the last look, or turned this far
 PASS_TIMEOUT_S = 45.0  # a doorway not passed in this long is crossed off (it led nowhere)
 BLOCKED_PASSES = 3  # this many passes abandoned on one edge in a mission: its doorway is blocked (route
 #                    around it); counted over the mission, not the leg: in warehouse-4's obstacle
@@ -117,6 +117,17 @@ GOAL_REFUTE_S = 8.0  # ... or there, facing its way, this long without the stop 
 GOAL_REFUTE_AWAY_M = 0.3  # ... "there": within this of the estimate since arriving
 DRIVE_FAULT_RESET_S = 1.0  # simulated missions: a drive fault is reset this long after it appears, and again
 LOOP_GAP_S = 0.5  # no cycle for this long: past the drives' RPDO deadline (0.35 s), they stopped on their own
+
+
+class DoorLook(NamedTuple):
+    """The door plan in use: the opening planned for, its path (None where none was found), and
+    when, where (x, y, yaw) and at which path index (step) it was planned or last kept (_door_kept)."""
+
+    opening: int
+    path: DoorPath | None
+    at: float
+    pose: tuple[float, float, float]
+    step: int  # the path index then
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,9 +185,7 @@ class ControlLoop:
         self._exit: ExitCommand | None = None
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
         self._passing_since = 0.0
-        # the door plan: the opening planned for, its path (None where none was found), and when
-        # and where (x, y, yaw) it was planned or last kept (_door_kept)
-        self._door: tuple[int, DoorPath | None, float, tuple[float, float, float]] | None = None
+        self._door: DoorLook | None = None  # the door plan in use, and its last look
         self.door_cfg = DoorPlanConfig()
         self._vantage: tuple[float, float] | None = None  # where to look from next (odometry frame)
         self._vantage_deadline = 0.0
@@ -905,7 +914,7 @@ class ControlLoop:
         if self._passing is not None:
             twist, passed = self._passing.update(pose, self.openings.get(self._passing.opening.id))
             planned = self._door_twist(pose) if not passed or self._door_planned() else None
-            path = self._door[1] if self._door is not None and self._door_planned() else None
+            path = self._door.path if self._door is not None and self._door_planned() else None
             if path is not None:
                 # through at the door plan's end: past the doorway, where the robot may turn
                 self._passed = path.done()
@@ -931,7 +940,7 @@ class ControlLoop:
     def _door_planned(self) -> bool:
         """The doorway being passed is passed by its door plan (``app.door_plan``)."""
         return (self._passing is not None and self._door is not None
-                and self._door[0] == self._passing.opening.id and self._door[1] is not None)
+                and self._door.opening == self._passing.opening.id and self._door.path is not None)
 
     def _door_twist(self, pose: OdomPose) -> Twist | None:
         """Through the doorway by way of a door plan, where the straight pass along its axis is
@@ -939,7 +948,7 @@ class ControlLoop:
         own twist. Once a doorway is planned for, its plan is followed, and renewed, to the end."""
         assert self._passing is not None
         o = self._passing.opening
-        if self._door is None or self._door[0] != o.id:
+        if self._door is None or self._door.opening != o.id:
             if self._passing.entering:
                 return None
             seen = self._axis_seen
@@ -948,8 +957,8 @@ class ControlLoop:
             if self._axis_clear(pose, o):
                 self._axis_seen = (o.id, self._now)
                 return None
-            self._door = (o.id, None, -math.inf, (math.nan, math.nan, math.nan))
-        _, path, at, _ = self._door
+            self._door = DoorLook(o.id, None, -math.inf, (math.nan, math.nan, math.nan), 0)
+        path, at = self._door.path, self._door.at
         if path is not None:
             twist = path.twist(pose.x, pose.y, pose.yaw)
             if twist is not None and (self._now - at < DOOR_REPLAN_S or self._door_kept(o.id, pose, path)):
@@ -959,27 +968,33 @@ class ControlLoop:
         elif self._now - at < DOOR_RETRY_S:
             return None
         path = self._plan_door(pose, o)
-        self._door = (o.id, path, self._now, (pose.x, pose.y, pose.yaw))
+        self._door = DoorLook(o.id, path, self._now, (pose.x, pose.y, pose.yaw), 0)
         twist = path.twist(pose.x, pose.y, pose.yaw) if path is not None else None
         return twist if twist is not None else Twist()
 
     def _door_kept(self, opening: int, pose: OdomPose, path: DoorPath) -> bool:
-        """Every DOOR_REPLAN_S: the door plan in use is kept while the robot has moved since
-        the last look and the rest of it is clear of the echoes seen now (the doorway's far side
-        comes into view as the robot goes); else it is planned again from where the robot stands.
-        (Renewed at every look, each plan from a pose a little further on began another manoeuvre:
-        warehouse-4 obstacles seed 1 episode 0 stood 40 s a metre before the half-blocked
-        dock-storage doorway, forward, back and turning both ways, on 20 plans.)"""
+        """Every DOOR_REPLAN_S: the door plan in use is kept while the robot has gained along it
+        since the last look and the rest of it is clear of the echoes seen now (the doorway's far
+        side comes into view as the robot goes); else it is planned again from where the robot
+        stands. (Renewed at every look, each plan from a pose a little further on began another
+        manoeuvre: warehouse-4 obstacles seed 1 episode 0 stood 40 s a metre before the
+        half-blocked dock-storage doorway, forward, back and turning both ways, on 20 plans.)
+        Gained: the path's index went on, or the robot moved during a turn or reverse of the plan
+        (which hold the index until done). Any motion was not enough: in seed 1 episode 3 the stuck
+        recovery's own moves kept a plan the field guard refused, and the doorway was passed 45 s
+        later than on a fresh plan."""
         assert self._door is not None
-        x, y, yaw = self._door[3]
+        x, y, yaw = self._door.pose
         turned = abs(wrap(pose.yaw - yaw))
-        if math.hypot(pose.x - x, pose.y - y) <= DOOR_MOVED_M and turned <= DOOR_TURNED_RAD:
+        moved = math.hypot(pose.x - x, pose.y - y) > DOOR_MOVED_M or turned > DOOR_TURNED_RAD
+        kind = path.kinds[path.i] if path.i < len(path.kinds) else "fwd"
+        if not (path.i > self._door.step or (kind != "fwd" and moved)):
             return False  # (stopped on it: the interlock or the guard refuses its next motion)
         echoes = Echoes(self._door_points(pose), self.cfg.safety.footprint, self.cfg.policy.avoidance,
                         self.door_cfg, turning_radius(self.cfg.safety))
         if not echoes.free_many(np.array(path.poses[path.i:]), echoes.pts).all():
             return False
-        self._door = (opening, path, self._now, (pose.x, pose.y, pose.yaw))
+        self._door = DoorLook(opening, path, self._now, (pose.x, pose.y, pose.yaw), path.i)
         return True
 
     def _door_points(self, pose: OdomPose) -> FloatArray:
@@ -1065,12 +1080,17 @@ class ControlLoop:
 
     def _recovery_clear(self, twist: Twist) -> bool:
         """A stuck recovery's move (reversing, turning in place) keeps the footprint off what the
-        scanner sees now and what it saw on the way here (the rear it cannot see now)."""
-        pts = self.rear.points(self.odometry.pose)
+        scanner sees now and what it saw on the way here (the rear it cannot see now); a reverse
+        goes only onto floor that the scanner saw free (``reverse_seen``)."""
+        pose = self.odometry.pose
+        fp = self.cfg.safety.footprint
+        pts = self.rear.points(pose)
         scan = self.lidar.latest()
         if scan is not None:
             pts = np.concatenate((pts, self._near_echoes(scan)))
-        return motion_clear(pts, twist.linear, twist.angular, RECOVERY_HORIZON_S, self.cfg.safety.footprint)
+        if not motion_clear(pts, twist.linear, twist.angular, RECOVERY_HORIZON_S, fp):
+            return False
+        return reverse_seen(self.rear, pose, twist.linear, twist.angular, RECOVERY_HORIZON_S, fp, scan)
 
     def _unstick(self, desired: Twist, twist: Twist) -> Twist:
         """Stuck: the policy wants to move, avoidance or the field guard keep the robot standing (an

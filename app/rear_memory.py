@@ -14,6 +14,12 @@ twist out for a short horizon and refuses it when the footprint would come close
 ``margin_m`` to a remembered echo that it is not already moving away from. It is a check the
 control loop makes before its own reversing and in-place turns (the stuck recovery), not part of
 the interlock: the interlock stays on the live scan alone, independent of everything else.
+
+An echo that was never kept is not there for ``motion_clear``: floor behind the robot that no kept
+scan saw (farther than REACH_M, or never in the field of view) looked free to it. In warehouse-8
+base seed 1 episode 7 the goal search turned round in storage and backed 3 m straight, blind,
+into a rack whose end it had seen only from 3 m away: the rear corner touched it. So a reverse is
+let through only onto floor a kept scan saw free (``reverse_seen``): unknown is not free.
 """
 
 from __future__ import annotations
@@ -25,12 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from app.avoidance import rect_distance, rollout_poses, scan_points
+from app.avoidance import rect_distance, rollout_poses, scan_points, thinned_beams
 from app.config import FootprintConfig
 from app.odometry import OdomPose
 from hal.types import Scan
 
 FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
 
 KEEP = 40  # scans remembered ...
 STEP_M = 0.1  # ... one each time the robot has moved this far ...
@@ -38,12 +45,17 @@ TURN_RAD = 0.2  # ... or turned this much since the last one kept
 REACH_M = 2.0  # echoes this close to the scanner (the rest cannot be reached in a recovery)
 THIN_BEAMS = 2  # the nearest of each 2 neighbouring beams (about 1 degree)
 MARGIN_M = 0.03  # a recovery move may not bring the footprint closer than this to an echo
+SEEN_M = 4.0  # a kept scan vouches for free floor this far from the scanner ...
+SEEN_SHORT_M = 0.1  # ... and this far short of the echo on the beam (the echo's own extent, its angle)
+OUTLINE_STEP_M = 0.05  # the grown footprint's outline is tested for seen floor at this spacing
 
 
 @dataclass(frozen=True, slots=True)
 class _Kept:
     pose: OdomPose  # where it was seen from
     xy: FloatArray  # (n, 2) echoes in the odometry frame
+    angles: FloatArray  # the thinned beams' bearings from the scanner (0 ahead, counter-clockwise) ...
+    ranges: FloatArray  # ... and their ranges (inf: no echo), for the floor the scan saw free
 
 
 class RearMemory:
@@ -65,7 +77,7 @@ class RearMemory:
         pts = scan_points(scan, self.footprint, REACH_M, thin=THIN_BEAMS)
         c, s = math.cos(pose.yaw), math.sin(pose.yaw)
         xy = np.column_stack((pose.x + c * pts[:, 0] - s * pts[:, 1], pose.y + s * pts[:, 0] + c * pts[:, 1]))
-        self._kept.append(_Kept(pose, xy))
+        self._kept.append(_Kept(pose, xy, *thinned_beams(scan, THIN_BEAMS)))
 
     def clear(self) -> None:
         """Forget everything (the robot was moved without its wheels: kidnapped, or a new start)."""
@@ -79,6 +91,63 @@ class RearMemory:
         c, s = math.cos(pose.yaw), math.sin(pose.yaw)
         dx, dy = xy[:, 0] - pose.x, xy[:, 1] - pose.y
         return np.column_stack((c * dx + s * dy, -s * dx + c * dy))
+
+
+    def seen_free(self, pose: OdomPose, pts: FloatArray, live: Scan | None = None) -> BoolArray:
+        """Which of ``pts`` (axle frame of ``pose``) a kept scan saw as free floor, or ``live``, a
+        scan taken at ``pose``: within SEEN_M of its scanner, inside its field of view and
+        SEEN_SHORT_M short of the beam's echo; or under the footprint at a kept pose (the robot
+        stood there)."""
+        c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+        xy = np.column_stack((pose.x + c * pts[:, 0] - s * pts[:, 1], pose.y + s * pts[:, 0] + c * pts[:, 1]))
+        kept = list(self._kept)
+        if live is not None:
+            kept.append(_Kept(pose, np.empty((0, 2)), *thinned_beams(live, THIN_BEAMS)))
+        seen = np.zeros(xy.shape[0], dtype=bool)
+        for k in kept:
+            if seen.all():
+                break
+            seen |= self._seen_by(k, xy)
+        return seen
+
+    def _seen_by(self, k: _Kept, xy: FloatArray) -> BoolArray:
+        c, s = math.cos(k.pose.yaw), math.sin(k.pose.yaw)
+        dx, dy = xy[:, 0] - k.pose.x, xy[:, 1] - k.pose.y
+        ax, ay = c * dx + s * dy, -s * dx + c * dy  # the kept pose's axle frame
+        under = rect_distance(ax, ay, self.footprint) == 0.0
+        if k.angles.shape[0] < 2:
+            return under
+        sx = ax - self.footprint.scanner_x_m
+        r, b = np.hypot(sx, ay), np.arctan2(ay, sx)
+        i = np.clip(np.searchsorted(k.angles, b), 1, k.angles.shape[0] - 1)
+        beam = np.minimum(k.ranges[i - 1], k.ranges[i])  # the nearer of the two beams either side
+        inside = (b >= k.angles[0]) & (b <= k.angles[-1])
+        return under | (inside & (r <= SEEN_M) & (r + SEEN_SHORT_M < beam))
+
+
+def reverse_seen(
+    memory: RearMemory, pose: OdomPose, linear: float, angular: float, horizon_s: float,
+    footprint: FootprintConfig, live: Scan | None = None, margin_m: float = MARGIN_M,
+) -> bool:
+    """A twist that reverses (``linear`` < 0) goes only onto floor seen free: the outline of the
+    footprint grown by ``margin_m``, at the end of ``horizon_s`` of the twist, is sampled, and each
+    sample outside the footprint now must be ``memory.seen_free`` (``live``: the scan now). Other
+    twists pass: the scanner sees ahead, and a turn in place sweeps only what ``motion_clear``
+    judges."""
+    if linear >= 0.0:
+        return True
+    xs, ys, yaws = rollout_poses(np.array([linear]), np.array([angular]), np.array([horizon_s]))
+    x, y, yaw = float(xs[0, -1]), float(ys[0, -1]), float(yaws[0, -1])
+    front, rear = footprint.front_m + margin_m, footprint.rear_m + margin_m
+    half = footprint.half_width_m + margin_m
+    along = np.linspace(-rear, front, max(2, math.ceil((front + rear) / OUTLINE_STEP_M) + 1))
+    across = np.linspace(-half, half, max(2, math.ceil(2 * half / OUTLINE_STEP_M) + 1))
+    ox = np.concatenate((along, along, np.full_like(across, -rear), np.full_like(across, front)))
+    oy = np.concatenate((np.full_like(along, half), np.full_like(along, -half), across, across))
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = np.column_stack((x + c * ox - s * oy, y + s * ox + c * oy))
+    pts = pts[rect_distance(pts[:, 0], pts[:, 1], footprint) > 0.0]
+    return pts.shape[0] == 0 or bool(memory.seen_free(pose, pts, live).all())
 
 
 def motion_clear(

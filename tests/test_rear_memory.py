@@ -16,7 +16,7 @@ from test_avoidance import footprint_gap, ray_cast
 from app.avoidance import scan_points
 from app.config import FootprintConfig
 from app.odometry import OdomPose
-from app.rear_memory import RearMemory, motion_clear
+from app.rear_memory import RearMemory, motion_clear, reverse_seen
 
 FP = FootprintConfig()
 # the aisle's south wall ends at x = 11.3 (the doorway's west jamb); the east jamb starts at 12.5
@@ -96,3 +96,51 @@ def test_remembered_points_are_where_the_walls_are_whatever_the_heading(yaw_deg:
     for x0, y0, x1, y1 in WALLS:
         on_wall |= (wx > x0 - 0.02) & (wx < x1 + 0.02) & (wy > y0 - 0.02) & (wy < y1 + 0.02)
     assert on_wall.all()
+
+
+# warehouse-8 storage: rack-3's base (x 9.0-14.0, y 12.15-13.05) and the room's south and north walls
+STORAGE = [(9.0, 12.15, 14.0, 13.05), (8.0, 9.0, 24.0, 9.1), (8.0, 14.9, 24.0, 15.0)]
+
+
+def back_off_from_the_turn(memory: RearMemory) -> list[tuple[float, bool, bool]]:
+    """Seed 1 base episode 7's goal search in storage: west along y 11.4 to (17.13, 11.4), a turn
+    in place to -14 degrees, then straight back, a centimetre at a time, the scans kept as the
+    control loop keeps them. Each step: (footprint gap to the scene, motion_clear on the
+    remembered and live echoes, reverse_seen)."""
+    for x in np.arange(19.0, 17.13, -0.05):
+        memory.add(ray_cast((x, 11.4, math.radians(-174.0)), STORAGE), OdomPose(x, 11.4, math.radians(-174.0)))
+    for yaw in np.radians(np.arange(-174.0, -13.9, 4.0)):
+        memory.add(ray_cast((17.13, 11.4, yaw), STORAGE), OdomPose(17.13, 11.4, yaw))
+    yaw = math.radians(-14.0)
+    steps = []
+    for d in np.arange(0.0, 3.2, 0.01):
+        p = (17.13 - d * math.cos(yaw), 11.4 - d * math.sin(yaw), yaw)
+        live = ray_cast(p, STORAGE)
+        memory.add(live, OdomPose(*p))
+        pts = np.concatenate((memory.points(OdomPose(*p)), scan_points(live, FP, 2.0)))
+        steps.append((footprint_gap(p, STORAGE), motion_clear(pts, *BACK, 1.0, FP),
+                      reverse_seen(memory, OdomPose(*p), *BACK, 1.0, FP, live)))
+    return steps
+
+
+def test_a_long_reverse_stops_where_the_floor_behind_was_not_seen_free() -> None:
+    steps = back_off_from_the_turn(RearMemory(FP))
+    # the echoes alone let it back onto the rack: its end was seen only from 3 m, beyond REACH_M
+    hit = next(i for i, (gap, _, _) in enumerate(steps) if gap == 0.0)
+    assert all(clear for _, clear, _ in steps[:hit + 1])
+    # the floor seen free stops it short of the rack, after most of the way
+    stop = next(i for i, (_, clear, seen) in enumerate(steps) if not (clear and seen))
+    assert 0.05 <= steps[stop][0] <= 0.2
+    assert stop >= hit - 20 and stop * 0.01 > 2.0
+
+
+def test_a_reverse_onto_floor_no_scan_saw_is_refused_and_the_way_in_is_not() -> None:
+    memory = RearMemory(FP)
+    here = (16.0, 11.4, 0.0)
+    memory.add(ray_cast(here, STORAGE), OdomPose(*here))  # set down facing east: the rear unseen
+    assert not reverse_seen(memory, OdomPose(*here), *BACK, 1.0, FP)
+    assert reverse_seen(memory, OdomPose(*here), 0.05, 0.0, 1.0, FP)  # ahead is the live scan's
+    memory.clear()
+    for x in np.arange(15.0, 16.01, 0.1):  # driven in from the west: the way back was seen
+        memory.add(ray_cast((x, 11.4, 0.0), STORAGE), OdomPose(x, 11.4, 0.0))
+    assert reverse_seen(memory, OdomPose(*here), *BACK, 1.0, FP, ray_cast(here, STORAGE))
