@@ -112,6 +112,14 @@ GOAL_APPROACH_M_S = 0.2  # goal in sight, no pose estimate yet: close in at this
 # warehouse-4 base episode 19 backed 1.1 m of the 2 m it stood ahead of its goal, then closed in on
 # the view again into the doorway behind it; at 3 m it backed on until homing had an estimate)
 GOAL_BACK_M = 3.0
+# ... but seen this much larger, the goal lies metres behind: rather than reversing blind at 0.05 m/s,
+# turn round and drive there forward, the scanner seeing the way, on a heading the scan sees now
+# (warehouse-8 base seed 1 episode 7 saw storage's view 1.5 times too large 7.7 m from its goal,
+# and 3 m blind back at 0.05 m/s touched a rack; floor seen free stops that, 0.2 m short)
+GOAL_RETREAT_SCALE = 1.3
+GOAL_RETREAT_M = 3.0  # ... at most this far
+GOAL_RETREAT_MIN_M = 1.0  # ... and only where the way gains this much, straight back from the view
+GOAL_RETREATS = 2  # ... at most this many times for a goal target
 GOAL_STALE_S = 4.0  # at the estimate with no new estimate for this long: the estimate is refuted
 GOAL_REFUTE_S = 8.0  # ... or there, facing its way, this long without the stop rule taking it
 GOAL_REFUTE_AWAY_M = 0.3  # ... "there": within this of the estimate since arriving
@@ -222,6 +230,8 @@ class ControlLoop:
         self._room_backed = 0.0  # m backed off for turns the field refused, since one was let through
         self._turn_in_place = True  # the interlock's last word: nothing inside the turning radius
         self._goal_backed = 0.0  # m backed off toward the goal view (seen too large) for this target
+        self._retreats = 0  # ... and retreats made from it (a vantage point behind)
+        self._retreat = False  # the vantage point is a retreat from the goal view
         self._at_goal_est: float | None = None  # when the robot arrived at homing's goal estimate
         self._goal_turn: tuple[float, float, float] | None = None  # (since, yaw then, direction)
         self._settle_off = False  # the last turn to the goal's heading was cut: homing drives on again
@@ -308,6 +318,7 @@ class ControlLoop:
             self._been.clear()
         self._transit_reached = False
         self._goal_backed = 0.0
+        self._retreats, self._retreat = 0, False
         self._clear_settling()
         self._room_backed = 0.0
         pose = self.odometry.pose
@@ -378,7 +389,7 @@ class ControlLoop:
                 best, best_score = (x, y), score
         if best is None:
             return False
-        self._vantage = best
+        self._vantage, self._retreat = best, False
         way_m = math.hypot(best[0] - pose.x, best[1] - pose.y)
         self._vantage_deadline = now + VANTAGE_SLACK_S + way_m / (0.5 * self.exit_search.cfg.speed_m_s)
         self.search.reset(now)
@@ -522,7 +533,9 @@ class ControlLoop:
         homing = self._goal_est is not None
         if self._vantage is not None:
             vx, vy = self._vantage
-            if math.hypot(vx - pose.x, vy - pose.y) < 0.3 or decision.identified or homing:
+            # (a retreat turns away from the goal view it has in sight: only arriving ends it)
+            sighted = decision.identified and not self._retreat
+            if math.hypot(vx - pose.x, vy - pose.y) < 0.3 or sighted or homing:
                 self._vantage = None
             elif self._stuck >= VANTAGE_STUCK_CYCLES or now > self._vantage_deadline:
                 # A vantage point is only a place to look from: stuck on the way after two rounds of
@@ -928,6 +941,8 @@ class ControlLoop:
             # in sight, no pose estimate yet (too few matches with depth): close in on the view slowly
             if match.m_s <= self.cfg.policy.m_s0 or not match.matched:
                 return Twist()
+            if match.scale_ratio > GOAL_RETREAT_SCALE and self._retreat_from_goal_view():
+                return Twist()  # the vantage point behind is driven to from the next cycle on
             if match.scale_ratio > 1.0 + self.cfg.policy.goal_scale_tol:
                 back = self._back_to_goal_view()
                 if back is not None:
@@ -1062,6 +1077,31 @@ class ControlLoop:
             log.debug("local_plan_detour", x=round(x, 2), y=round(y, 2), via=via)
         self._plan = (self._now, (x, y), point)
         return point
+
+    def _retreat_from_goal_view(self) -> bool:
+        """The goal view seen far larger than in the goal picture: a vantage point behind, on the
+        heading within the scan's view (100-135 degrees either side) whose free corridor gains
+        most straight back from the view, at most GOAL_RETREAT_M away (see GOAL_RETREAT_SCALE).
+        False where none gains GOAL_RETREAT_MIN_M, or GOAL_RETREATS were made: back off instead."""
+        scan = self.lidar.latest()
+        if scan is None or self._retreats >= GOAL_RETREATS:
+            return False
+        fp = self.cfg.safety.footprint
+        headings = np.radians(np.concatenate((np.arange(100.0, 136.0, 5.0), -np.arange(100.0, 136.0, 5.0))))
+        free = corridor_free(scan_points(scan, fp, 8.0), headings, fp.half_width_m + 0.1, fp.front_m)
+        d = np.minimum(free - 0.6, GOAL_RETREAT_M)
+        gain = -d * np.cos(headings)
+        k = int(np.argmax(gain))
+        if gain[k] < GOAL_RETREAT_MIN_M:
+            return False
+        pose, way = self.odometry.pose, float(d[k])
+        self._vantage = pose.to_odom(way * math.cos(headings[k]), way * math.sin(headings[k]))
+        self._vantage_deadline = self._now + VANTAGE_SLACK_S + way / (0.5 * self.exit_search.cfg.speed_m_s)
+        self._retreat = True
+        self._retreats += 1
+        log.info("goal_view_retreat", x=round(self._vantage[0], 2), y=round(self._vantage[1], 2),
+                 gain_m=round(float(gain[k]), 2), retreats=self._retreats)
+        return True
 
     def _back_to_goal_view(self) -> Twist | None:
         """The goal view seen larger than in the goal picture: back away from it (see goal_back_off)."""
