@@ -163,6 +163,7 @@ class NavigatorConfig:
     lost_retries: int = 3  # lost this many times with no target reached in between -> stopped
     fault_hold_s: float = 2.0  # every fault must stay clear this long before init_rotate again
     fault_timeout_s: float = 30.0  # a fault not cleared (for the hold time) this long -> stopped, giving up
+    blocked_start_s: float = 10.0  # init_rotate held by the interlock's stop this long: fault (field blocked)
     history: int = 256  # transitions kept for the service status and plots
     goal_m_s_min: float = 0.1  # a goal image is confirmed in a room when its best m_s there reaches this
     # Matching's word against RoomNet's: the goal room's own view in sight is strong evidence.
@@ -319,6 +320,7 @@ POSITIVE: frozenset[str] = frozenset(
         "navigator.lost_retries",
         "navigator.fault_hold_s",
         "navigator.fault_timeout_s",
+        "navigator.blocked_start_s",
         "navigator.history",
         "navigator.goal_m_s_min",
         "navigator.goal_sight_s",

@@ -240,7 +240,8 @@ STATE_COMMANDS: Final[dict[str, tuple[Mode, str]]] = {
     "approach_goal": (Mode.SEEK, "in the goal room: the policy steers to the goal view (GoalRule)"),
     "goal_reached": (Mode.STOP, "declared stop at the goal view"),
     "lost": (Mode.ROTATE, "momentary: the target was not found; start again with init_rotate"),
-    "fault": (Mode.STOP, "drive fault, stale sensor or interlock fault; wait until clear for the hold time"),
+    "fault": (Mode.STOP, "drive fault, stale sensor, interlock fault or a field blocked at init_rotate; "
+                         "wait until clear for the hold time"),
     "stopped": (Mode.STOP, "stopped by the user (resume, new goal or cancel) or the mission gave up"),
 }
 
@@ -254,7 +255,8 @@ TRANSITIONS: Final[list[dict[str, Any]]] = [
      "conditions": ["cancel_requested"], "before": ["_drop_requests"],
      "doc": "user cancel: the goal is dropped"},
     {"trigger": "fault", "source": _MOVING, "dest": "fault", "conditions": ["faulted"],
-     "doc": "drive fault, stale sensor or interlock fault"},
+     "doc": "drive fault, stale sensor, interlock fault, or init_rotate held by the interlock's stop "
+            "for navigator.blocked_start_s"},
     {"trigger": "recover", "source": "fault", "dest": "init_rotate", "conditions": ["faults_clear"],
      "doc": "every fault clear for navigator.fault_hold_s: start over (the robot may have moved)"},
     {"trigger": "fault_timeout", "source": "fault", "dest": "stopped", "conditions": ["fault_persists"],
@@ -405,6 +407,7 @@ class Navigator:
         self._state_s = 0.0  # active seconds in the current state
         self._leg_s = 0.0  # active seconds on the current target
         self._clear_since: float | None = None  # faults clear since
+        self._stop_since: float | None = None  # the interlock's stop held since
         self._machine = Machine(
             model=self,
             states=list(STATES),
@@ -484,6 +487,10 @@ class Navigator:
             self._yaw = obs.yaw
         self._state_s += self._dt
         self._leg_s += self._dt
+        if not obs.safety_stop:
+            self._stop_since = None
+        elif self._stop_since is None:
+            self._stop_since = self._now
         if self._fault_text(obs):
             self._clear_since = None
         elif self._clear_since is None:
@@ -797,6 +804,14 @@ class Navigator:
             parts.append(f"stale: {', '.join(obs.stale)}")
         if obs.safety_fault:
             parts.append(f"interlock fault: {obs.safety_fault}")
+        # A robot set down with something inside its protective field cannot turn: the interlock
+        # holds its stop and init_rotate would wait for ever with nothing said (warehouse-4
+        # obstacles seed 1 episode 17 stood 400 s 0.74 m before a box). Said as a fault, with
+        # what to do; in fault the stop still held keeps it (the other states' stops are brief).
+        held = self._now - self._stop_since if self._stop_since is not None else 0.0
+        if self.state in ("init_rotate", "fault") and held >= self.cfg.blocked_start_s - _EPS:
+            parts.append(f"the interlock has held its stop {held:.0f} s turning in place: something is "
+                         "inside the protective field; clear it or move the robot")
         return "; ".join(parts)
 
     def _report(self) -> TargetReport | None:

@@ -665,6 +665,29 @@ def test_fault_stops_and_recovers_to_init_rotate_after_the_hold_time() -> None:
     assert sim.state == "fault" and "interlock fault: scanner status 0x04" in sim.nav.status.reason
 
 
+def test_a_start_with_the_field_blocked_is_a_fault_that_says_so_and_clears_with_the_field() -> None:
+    sim = Sim()
+    sim.to_init_rotate()
+    n = round(CFG.blocked_start_s / DT)
+    for _ in range(n):  # the interlock holds its stop, from the first of these: the turn cannot begin
+        sim.tick(yaw=0.0, safety_stop=True)
+    assert sim.state == "init_rotate"
+    cmd = sim.tick(yaw=0.0, safety_stop=True)
+    assert sim.state == "fault" and cmd.mode is Mode.STOP
+    assert "inside the protective field" in cmd.status.reason, cmd.status.reason
+    for _ in range(20):  # still held: still the fault
+        sim.tick(yaw=0.0, safety_stop=True)
+    assert sim.state == "fault"
+    for _ in range(round(CFG.fault_hold_s / DT) + 1):  # the box taken away
+        sim.tick(yaw=0.0)
+    assert sim.state == "init_rotate" and sim.nav.status.goal == goal()
+    # a brief stop in another state is the interlock's alone
+    sim.to_seek("dock")
+    for _ in range(n + 5):
+        sim.tick(safety_stop=True)
+    assert sim.state == "seek_transit"
+
+
 def test_a_fault_that_never_clears_stops_the_mission_naming_it() -> None:
     sim = Sim()
     sim.to_seek("dock")
