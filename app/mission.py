@@ -36,7 +36,15 @@ from app.log import get_logger
 from app.matching import FeatureMatcher, ImageFeatures, MatchResult
 from app.navigator import Mode, NavCommand, Navigator, Observation, Target, TargetReport
 from app.odometry import OdomPose, WheelOdometry, wrap
-from app.openings import Opening, OpeningMemory, across_centre, find_openings, in_passage, through
+from app.openings import (
+    Opening,
+    OpeningMemory,
+    across_centre,
+    find_openings,
+    in_passage,
+    span_across,
+    through,
+)
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear, reverse_seen
@@ -78,6 +86,10 @@ FALSE_EXIT_M = 0.6  # openings this close to one passed without leaving the room
 VANTAGES = 3  # search: full scans from this many more places before the search is exhausted
 VANTAGE_STEP_M = 6.0  # ... each at most this far from the last (openings seen on the way are visited
 #                       first; 3 m vantages never reached the far end of warehouse-8's 24 m aisle)
+VANTAGE_FAR_M = 12.0  # ... or, where the way is free beyond that (a corridor), up to this far: the
+#                     scanner finds a doorway in a 3 m corridor's side wall only from 5-7 m, and 6 m
+#                     steps from the way already driven never left warehouse-8's aisle's east half
+#                     (base seed 1 episode 0: the office doorway 8 m west of the start, never seen)
 VANTAGE_SLACK_S = 15.0  # ... and given up (look from where the robot stands) when not reached in this
 #                        long plus the way at half the seek speed (30 s gave up a 6 m one under way)
 VANTAGE_NARROW_M = 4.0  # ... and, where the room is narrower than this across the way there, on its
@@ -355,7 +367,7 @@ class ControlLoop:
             return False
         pose = self.odometry.pose
         self._looked.append((pose.x, pose.y))
-        pts = scan_points(scan, self.cfg.safety.footprint, 8.0)
+        pts = scan_points(scan, self.cfg.safety.footprint, VANTAGE_FAR_M + 1.0)
         headings = np.radians(np.arange(-135.0, 136.0, 10.0))
         free = corridor_free(pts, headings, self.cfg.safety.footprint.half_width_m + 0.1,
                              self.cfg.safety.footprint.front_m)
@@ -368,10 +380,7 @@ class ControlLoop:
         # middle, where its goal is, to the corners (535 s; 241 s without).
         looked = [*self._looked, *self._been] if self._target_kind == "transit" else self._looked
         best, best_score = None, 0.0
-        for h, f in zip(headings, free, strict=True):
-            d = min(float(f) - 0.6, VANTAGE_STEP_M)
-            if d < 1.0:
-                continue
+        for h, d in vantage_reaches(pts, headings, free):
             # In a narrow room, look from its middle line: a goal picture taken from there facing a
             # long wall is seen from the wall's side at more than twice its scale and matches
             # nothing (warehouse-8 base episode 15, the aisle 3 m wide, its goal 2.2 m from the north
@@ -1180,6 +1189,26 @@ class ControlLoop:
                 return turns[1]  # both turns swing the field onto something: the other way, as before
             return Twist()  # a turn either way would touch: stand (the leg's time-out takes over)
         return twist
+
+
+def vantage_reaches(points: FloatArray, headings: FloatArray, free: FloatArray) -> list[tuple[float, float]]:
+    """(heading, distance) of the places weighed as search vantage points (axle frame; ``free``:
+    each heading's free corridor, ``points`` the echoes): on each heading with room,
+    min(free - 0.6, VANTAGE_STEP_M); and where the way runs on as a corridor (the free span
+    across it there narrower than VANTAGE_NARROW_M), every metre farther up to VANTAGE_FAR_M."""
+    out: list[tuple[float, float]] = []
+    for heading, f in zip(headings, free, strict=True):
+        h, reach = float(heading), float(f) - 0.6
+        if reach < 1.0:
+            continue
+        out.append((h, min(reach, VANTAGE_STEP_M)))
+        if reach < VANTAGE_STEP_M + 1.0:
+            continue
+        span = span_across(points, VANTAGE_STEP_M * math.cos(h), VANTAGE_STEP_M * math.sin(h), h, 0.5)
+        if span is not None and span[1] - span[0] <= VANTAGE_NARROW_M:
+            farther = np.arange(VANTAGE_STEP_M + 1.0, min(reach, VANTAGE_FAR_M) + 1e-9, 1.0)
+            out += [(h, float(d)) for d in farther]
+    return out
 
 
 def clear_of_doorway(

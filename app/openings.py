@@ -370,10 +370,17 @@ def across_centre(
     """(x, y) moved across ``heading`` to the middle of the free span there (``free_span`` in the
     frame of (x, y) facing ``heading``; points and (x, y) in one frame). Unchanged where either
     side shows no echo or the span is wider than ``max_width_m``."""
-    c, s = math.cos(heading), math.sin(heading)
-    rx, ry = points[:, 0] - x, points[:, 1] - y
-    span = free_span(np.column_stack((c * rx + s * ry, -s * rx + c * ry)), band_m)
+    span = span_across(points, x, y, heading, band_m)
     if span is None or span[1] - span[0] > max_width_m:
         return x, y
     mid = 0.5 * (span[0] + span[1])
-    return x - s * mid, y + c * mid
+    return x - math.sin(heading) * mid, y + math.cos(heading) * mid
+
+
+def span_across(
+    points: npt.NDArray[np.float64], x: float, y: float, heading: float, band_m: float
+) -> tuple[float, float] | None:
+    """``free_span`` at (x, y) facing ``heading`` (points and (x, y) in one frame)."""
+    c, s = math.cos(heading), math.sin(heading)
+    rx, ry = points[:, 0] - x, points[:, 1] - y
+    return free_span(np.column_stack((c * rx + s * ry, -s * rx + c * ry)), band_m)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
 import pytest
 
 from app.demo import DEMO_START, demo_config, demo_goal, demo_map_dir, goal_image_for
@@ -19,10 +20,13 @@ from app.mission import (
     GOAL_REFUTE_S,
     GOAL_STALE_S,
     GOAL_TURN_STALL_S,
+    VANTAGE_FAR_M,
+    VANTAGE_STEP_M,
     clear_of_doorway,
     goal_estimate_verdict,
     goal_turn,
     run_sim_mission,
+    vantage_reaches,
 )
 from app.odometry import OdomPose
 from app.seek import SeekConfig
@@ -271,3 +275,26 @@ def test_at_the_goal_estimate_homing_turns_on_the_spot_and_to_this_frames_headin
     assert final_goal_yaw(held, None, 0.4) == held.yaw
     wrong = GoalEstimate(10.4, 3.5, 0.5, math.radians(20.0), 80, 2.9)  # a stray solve, metres off
     assert final_goal_yaw(held, wrong, 0.4) == held.yaw
+
+
+def _walls(*segments: tuple[float, float, float, float]) -> np.ndarray:
+    """Echo points every 5 cm along wall segments (x0, y0, x1, y1), axle frame."""
+    pts = []
+    for x0, y0, x1, y1 in segments:
+        n = max(2, int(math.hypot(x1 - x0, y1 - y0) / 0.05))
+        pts.append(np.column_stack((np.linspace(x0, x1, n), np.linspace(y0, y1, n))))
+    return np.concatenate(pts)
+
+
+def test_search_vantage_points_go_on_down_a_corridor_not_across_open_floor() -> None:
+    # warehouse-8's aisle, 3 m wide, the robot on its middle line facing west, 16 m of it ahead
+    corridor = _walls((-8.0, 1.5, 16.0, 1.5), (-8.0, -1.5, 16.0, -1.5))
+    headings = np.radians([0.0, 90.0])
+    free = np.array([15.4, 1.1])
+    reaches = vantage_reaches(corridor, headings, free)
+    ahead = [d for h, d in reaches if h == 0.0]
+    assert ahead == [VANTAGE_STEP_M, *np.arange(VANTAGE_STEP_M + 1.0, VANTAGE_FAR_M + 0.5, 1.0)]
+    assert [d for h, d in reaches if h > 0.0] == []  # the wall 1.5 m aside: no room
+    # a 10 m wide hall: the same way free, but no corridor
+    hall = _walls((-8.0, 5.0, 16.0, 5.0), (-8.0, -5.0, 16.0, -5.0))
+    assert vantage_reaches(hall, headings[:1], free[:1]) == [(0.0, VANTAGE_STEP_M)]
