@@ -90,6 +90,7 @@ VANTAGE_FAR_M = 12.0  # ... or, where the way is free beyond that (a corridor), 
 #                     scanner finds a doorway in a 3 m corridor's side wall only from 5-7 m, and 6 m
 #                     steps from the way already driven never left warehouse-8's aisle's east half
 #                     (base seed 1 episode 0: the office doorway 8 m west of the start, never seen)
+VANTAGE_NEW_M = 4.0  # ... used only where the 6 m ones all lie nearer than this to where it looked
 VANTAGE_SLACK_S = 15.0  # ... and given up (look from where the robot stands) when not reached in this
 #                        long plus the way at half the seek speed (30 s gave up a 6 m one under way)
 VANTAGE_NARROW_M = 4.0  # ... and, where the room is narrower than this across the way there, on its
@@ -379,7 +380,7 @@ class ControlLoop:
         # counting the way there took warehouse-8 obstacles 11's vantage points from dock-b's
         # middle, where its goal is, to the corners (535 s; 241 s without).
         looked = [*self._looked, *self._been] if self._target_kind == "transit" else self._looked
-        best, best_score = None, 0.0
+        cands: list[tuple[float, float, tuple[float, float]]] = []  # (score, way, place)
         for h, d in vantage_reaches(pts, headings, free):
             # In a narrow room, look from its middle line: a goal picture taken from there facing a
             # long wall is seen from the wall's side at more than twice its scale and matches
@@ -394,8 +395,9 @@ class ControlLoop:
             if any(through(pose, probe, o) for o in self.openings.openings):
                 continue  # out through a doorway (the one it came by, too): not this room
             score = min(math.hypot(x - lx, y - ly) for lx, ly in looked)
-            if score > best_score:
-                best, best_score = (x, y), score
+            if score > 0.0:
+                cands.append((score, d, (x, y)))
+        best = pick_vantage(cands)
         if best is None:
             return False
         self._vantage, self._retreat = best, False
@@ -1189,6 +1191,24 @@ class ControlLoop:
                 return turns[1]  # both turns swing the field onto something: the other way, as before
             return Twist()  # a turn either way would touch: stand (the leg's time-out takes over)
         return twist
+
+
+def pick_vantage(cands: Sequence[tuple[float, float, tuple[float, float]]]) -> tuple[float, float] | None:
+    """The search's next vantage point from (score: metres from where it looked, way there,
+    place): the best-scoring one within VANTAGE_STEP_M; only where that is nearer than
+    VANTAGE_NEW_M to where it looked, one farther down a corridor (``vantage_reaches``): the nearest
+    at least VANTAGE_NEW_M from it, else the best-scoring. (So the corridor's far points change
+    nothing where a 6 m step already leads somewhere new: warehouse-8 obstacles episode 4, entering
+    the aisle from dock-a, found the wash doorway later on a 12 m vantage point, round the boxes.)"""
+    near = [c for c in cands if c[1] <= VANTAGE_STEP_M]
+    best = max(near, key=lambda c: c[0]) if near else None
+    far = [c for c in cands if c[1] > VANTAGE_STEP_M]
+    if far and (best is None or best[0] < VANTAGE_NEW_M):
+        new = [c for c in far if c[0] >= VANTAGE_NEW_M]
+        pick = min(new, key=lambda c: c[1]) if new else max(far, key=lambda c: c[0])
+        if best is None or pick[0] > best[0]:
+            best = pick
+    return None if best is None else best[2]
 
 
 def vantage_reaches(points: FloatArray, headings: FloatArray, free: FloatArray) -> list[tuple[float, float]]:

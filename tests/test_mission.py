@@ -21,10 +21,12 @@ from app.mission import (
     GOAL_STALE_S,
     GOAL_TURN_STALL_S,
     VANTAGE_FAR_M,
+    VANTAGE_NEW_M,
     VANTAGE_STEP_M,
     clear_of_doorway,
     goal_estimate_verdict,
     goal_turn,
+    pick_vantage,
     run_sim_mission,
     vantage_reaches,
 )
@@ -298,3 +300,17 @@ def test_search_vantage_points_go_on_down_a_corridor_not_across_open_floor() -> 
     # a 10 m wide hall: the same way free, but no corridor
     hall = _walls((-8.0, 5.0, 16.0, 5.0), (-8.0, -5.0, 16.0, -5.0))
     assert vantage_reaches(hall, headings[:1], free[:1]) == [(0.0, VANTAGE_STEP_M)]
+
+
+def test_a_vantage_point_down_a_corridor_is_taken_only_where_the_near_ones_lead_nowhere_new() -> None:
+    step = VANTAGE_STEP_M
+    # a 6 m step leads somewhere new: the corridor's far points change nothing
+    cands = [(6.0, step, (6.0, 0.0)), (11.0, step + 5.0, (11.0, 0.0)), (2.0, step, (0.0, 6.0))]
+    assert pick_vantage(cands) == (6.0, 0.0)
+    # every 6 m step lies near the way driven: the nearest far point new enough, not the farthest
+    cands = [(1.2, step, (-6.0, 0.0)), (1.3, step, (-5.0, 1.3)), (2.2, step + 3.0, (-9.0, 0.0)),
+             (VANTAGE_NEW_M + 0.2, step + 5.0, (-11.0, 0.0)), (VANTAGE_NEW_M + 1.2, step + 6.0, (-12.0, 0.0))]
+    assert pick_vantage(cands) == (-11.0, 0.0)
+    # none new enough: the best-scoring, near or far
+    assert pick_vantage(cands[:3]) == (-9.0, 0.0)
+    assert pick_vantage([]) is None
