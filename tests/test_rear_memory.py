@@ -107,8 +107,9 @@ def back_off_from_the_turn(memory: RearMemory) -> list[tuple[float, bool, bool]]
     in place to -14 degrees, then straight back, a centimetre at a time, the scans kept as the
     control loop keeps them. Each step: (footprint gap to the scene, motion_clear on the
     remembered and live echoes, reverse_seen)."""
+    west = math.radians(-174.0)
     for x in np.arange(19.0, 17.13, -0.05):
-        memory.add(ray_cast((x, 11.4, math.radians(-174.0)), STORAGE), OdomPose(x, 11.4, math.radians(-174.0)))
+        memory.add(ray_cast((x, 11.4, west), STORAGE), OdomPose(x, 11.4, west))
     for yaw in np.radians(np.arange(-174.0, -13.9, 4.0)):
         memory.add(ray_cast((17.13, 11.4, yaw), STORAGE), OdomPose(17.13, 11.4, yaw))
     yaw = math.radians(-14.0)
