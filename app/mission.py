@@ -47,7 +47,7 @@ from app.openings import (
 )
 from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
-from app.rear_memory import RearMemory, motion_clear, reverse_seen
+from app.rear_memory import RearMemory, motion_clear
 from app.safety import SafetyInterlock, SafetyState, turning_radius
 from app.seek import DoorPass, ExitCommand, ExitSearch, SeekConfig, drive_to, opening_for_bearing, turn_to
 from app.topomap import TopoMap
@@ -1132,7 +1132,7 @@ class ControlLoop:
     def _recovery_clear(self, twist: Twist) -> bool:
         """A stuck recovery's move (reversing, turning in place) keeps the footprint off what the
         scanner sees now and what it saw on the way here (the rear it cannot see now); a reverse
-        goes only onto floor that the scanner saw free (``reverse_seen``)."""
+        goes only onto floor that the scanner saw free (``RearMemory.reverse_ok``)."""
         pose = self.odometry.pose
         fp = self.cfg.safety.footprint
         pts = self.rear.points(pose)
@@ -1141,7 +1141,7 @@ class ControlLoop:
             pts = np.concatenate((pts, self._near_echoes(scan)))
         if not motion_clear(pts, twist.linear, twist.angular, RECOVERY_HORIZON_S, fp):
             return False
-        return reverse_seen(self.rear, pose, twist.linear, twist.angular, RECOVERY_HORIZON_S, fp, scan)
+        return self.rear.reverse_ok(pose, twist.linear, twist.angular, RECOVERY_HORIZON_S, scan)
 
     def _unstick(self, desired: Twist, twist: Twist) -> Twist:
         """Stuck: the policy wants to move, avoidance or the field guard keep the robot standing (an

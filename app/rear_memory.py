@@ -19,7 +19,8 @@ An echo that was never kept is not there for ``motion_clear``: floor behind the 
 scan saw (farther than REACH_M, or never in the field of view) looked free to it. In warehouse-8
 base seed 1 episode 7 the goal search turned round in storage and backed 3 m straight, blind,
 into a rack whose end it had seen only from 3 m away: the rear corner touched it. So a reverse is
-let through only onto floor a kept scan saw free (``reverse_seen``): unknown is not free.
+let through only onto floor a kept scan saw free (``RearMemory.reverse_ok``): floor a scan saw an
+echo in front of is not free, and floor never in view (the rear at a start) only for BLIND_BACK_M.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 import numpy.typing as npt
@@ -48,6 +50,7 @@ MARGIN_M = 0.03  # a recovery move may not bring the footprint closer than this 
 SEEN_M = 4.0  # a kept scan vouches for free floor this far from the scanner ...
 SEEN_SHORT_M = 0.1  # ... and this far short of the echo on the beam (the echo's own extent, its angle)
 OUTLINE_STEP_M = 0.05  # the grown footprint's outline is tested for seen floor at this spacing
+BLIND_BACK_M = 0.3  # a reverse onto floor never in view goes at most this far from where that began
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +70,7 @@ class RearMemory:
         self.footprint = footprint
         self.step_m, self.turn_rad = step_m, turn_rad
         self._kept: deque[_Kept] = deque(maxlen=keep)
+        self._blind_from: tuple[float, float] | None = None  # where reversing onto unseen floor began
 
     def add(self, scan: Scan, pose: OdomPose) -> None:
         if self._kept:
@@ -74,6 +78,9 @@ class RearMemory:
             moved = math.hypot(pose.x - last.x, pose.y - last.y)
             if moved < self.step_m and abs(pose.yaw - last.yaw) < self.turn_rad:
                 return
+            ahead = (pose.x - last.x) * math.cos(pose.yaw) + (pose.y - last.y) * math.sin(pose.yaw)
+            if moved >= self.step_m and ahead > 0.5 * moved:
+                self._blind_from = None  # driven on forward: a reverse blind begins afresh
         pts = scan_points(scan, self.footprint, REACH_M, thin=THIN_BEAMS)
         c, s = math.cos(pose.yaw), math.sin(pose.yaw)
         xy = np.column_stack((pose.x + c * pts[:, 0] - s * pts[:, 1], pose.y + s * pts[:, 0] + c * pts[:, 1]))
@@ -82,6 +89,7 @@ class RearMemory:
     def clear(self) -> None:
         """Forget everything (the robot was moved without its wheels: kidnapped, or a new start)."""
         self._kept.clear()
+        self._blind_from = None
 
     def points(self, pose: OdomPose) -> FloatArray:
         """Every remembered echo in the axle frame of ``pose``, (n, 2)."""
@@ -93,49 +101,79 @@ class RearMemory:
         return np.column_stack((c * dx + s * dy, -s * dx + c * dy))
 
 
-    def seen_free(self, pose: OdomPose, pts: FloatArray, live: Scan | None = None) -> BoolArray:
-        """Which of ``pts`` (axle frame of ``pose``) a kept scan saw as free floor, or ``live``, a
-        scan taken at ``pose``: within SEEN_M of its scanner, inside its field of view and
-        SEEN_SHORT_M short of the beam's echo; or under the footprint at a kept pose (the robot
-        stood there)."""
+    def floor(self, pose: OdomPose, pts: FloatArray, live: Scan | None = None) -> tuple[BoolArray, BoolArray]:
+        """(free, hidden) for ``pts`` (axle frame of ``pose``). Free: a kept scan, or ``live``,
+        a scan taken at ``pose``, saw the floor there (within SEEN_M of its scanner, inside its
+        field of view and SEEN_SHORT_M short of the beam's echo), or the robot stood there (under
+        the footprint at a kept pose). Hidden: not free, and some scan looked there and saw an echo
+        on the way (at or behind a rack's face). Neither: never in view (the rear at a start)."""
         c, s = math.cos(pose.yaw), math.sin(pose.yaw)
         xy = np.column_stack((pose.x + c * pts[:, 0] - s * pts[:, 1], pose.y + s * pts[:, 0] + c * pts[:, 1]))
         kept = list(self._kept)
         if live is not None:
             kept.append(_Kept(pose, np.empty((0, 2)), *thinned_beams(live, THIN_BEAMS)))
-        seen = np.zeros(xy.shape[0], dtype=bool)
+        free = np.zeros(xy.shape[0], dtype=bool)
+        hidden = np.zeros(xy.shape[0], dtype=bool)
         for k in kept:
-            if seen.all():
+            if free.all():
                 break
-            seen |= self._seen_by(k, xy)
-        return seen
+            f, h = self._seen_by(k, xy)
+            free |= f
+            hidden |= h
+        return free, hidden & ~free
 
-    def _seen_by(self, k: _Kept, xy: FloatArray) -> BoolArray:
+    def reverse_ok(
+        self, pose: OdomPose, linear: float, angular: float, horizon_s: float, live: Scan | None = None
+    ) -> bool:
+        """A reverse (``linear`` < 0) may go where ``reverse_floor`` finds the floor seen free; onto
+        floor never in view only while within BLIND_BACK_M of where that began (a robot set down
+        in a tight spot must be able to back out of it: warehouse-8 obstacles seed 1 episode 14
+        stood 600 s at its start, every turn cut and its first back-off refused); never onto
+        hidden floor. Other twists pass."""
+        if linear >= 0.0:
+            return True
+        floor = reverse_floor(self, pose, linear, angular, horizon_s, live)
+        if floor is Floor.SEEN:
+            self._blind_from = None
+            return True
+        if floor is Floor.HIDDEN:
+            return False
+        if self._blind_from is None:
+            self._blind_from = (pose.x, pose.y)
+        return math.dist(self._blind_from, (pose.x, pose.y)) < BLIND_BACK_M
+
+    def _seen_by(self, k: _Kept, xy: FloatArray) -> tuple[BoolArray, BoolArray]:
         c, s = math.cos(k.pose.yaw), math.sin(k.pose.yaw)
         dx, dy = xy[:, 0] - k.pose.x, xy[:, 1] - k.pose.y
         ax, ay = c * dx + s * dy, -s * dx + c * dy  # the kept pose's axle frame
         under = rect_distance(ax, ay, self.footprint) == 0.0
         if k.angles.shape[0] < 2:
-            return under
+            return under, np.zeros_like(under)
         sx = ax - self.footprint.scanner_x_m
         r, b = np.hypot(sx, ay), np.arctan2(ay, sx)
         i = np.clip(np.searchsorted(k.angles, b), 1, k.angles.shape[0] - 1)
         beam = np.minimum(k.ranges[i - 1], k.ranges[i])  # the nearer of the two beams either side
-        inside = (b >= k.angles[0]) & (b <= k.angles[-1])
-        return under | (inside & (r <= SEEN_M) & (r + SEEN_SHORT_M < beam))
+        looked = (b >= k.angles[0]) & (b <= k.angles[-1]) & (r <= SEEN_M)
+        short = r + SEEN_SHORT_M < beam
+        return under | (looked & short), looked & ~short
 
 
-def reverse_seen(
+class Floor(Enum):
+    """What the kept scans say of the floor a reverse would go onto."""
+
+    SEEN = "seen free"
+    UNSEEN = "never in view"
+    HIDDEN = "at or behind an echo"
+
+
+def reverse_floor(
     memory: RearMemory, pose: OdomPose, linear: float, angular: float, horizon_s: float,
-    footprint: FootprintConfig, live: Scan | None = None, margin_m: float = MARGIN_M,
-) -> bool:
-    """A twist that reverses (``linear`` < 0) goes only onto floor seen free: the outline of the
-    footprint grown by ``margin_m``, at the end of ``horizon_s`` of the twist, is sampled, and each
-    sample outside the footprint now must be ``memory.seen_free`` (``live``: the scan now). Other
-    twists pass: the scanner sees ahead, and a turn in place sweeps only what ``motion_clear``
-    judges."""
-    if linear >= 0.0:
-        return True
+    live: Scan | None = None, margin_m: float = MARGIN_M,
+) -> Floor:
+    """The floor a twist goes onto: the outline of the footprint grown by ``margin_m``, at the
+    end of ``horizon_s`` of the twist, sampled, each sample outside the footprint now judged by
+    ``memory.floor`` (``live``: the scan now): HIDDEN if any is, else UNSEEN if any is, else SEEN."""
+    footprint = memory.footprint
     xs, ys, yaws = rollout_poses(np.array([linear]), np.array([angular]), np.array([horizon_s]))
     x, y, yaw = float(xs[0, -1]), float(ys[0, -1]), float(yaws[0, -1])
     front, rear = footprint.front_m + margin_m, footprint.rear_m + margin_m
@@ -147,7 +185,12 @@ def reverse_seen(
     c, s = math.cos(yaw), math.sin(yaw)
     pts = np.column_stack((x + c * ox - s * oy, y + s * ox + c * oy))
     pts = pts[rect_distance(pts[:, 0], pts[:, 1], footprint) > 0.0]
-    return pts.shape[0] == 0 or bool(memory.seen_free(pose, pts, live).all())
+    if pts.shape[0] == 0:
+        return Floor.SEEN
+    free, hidden = memory.floor(pose, pts, live)
+    if hidden.any():
+        return Floor.HIDDEN
+    return Floor.SEEN if free.all() else Floor.UNSEEN
 
 
 def motion_clear(

@@ -16,7 +16,7 @@ from test_avoidance import footprint_gap, ray_cast
 from app.avoidance import scan_points
 from app.config import FootprintConfig
 from app.odometry import OdomPose
-from app.rear_memory import RearMemory, motion_clear, reverse_seen
+from app.rear_memory import BLIND_BACK_M, Floor, RearMemory, motion_clear, reverse_floor
 
 FP = FootprintConfig()
 # the aisle's south wall ends at x = 11.3 (the doorway's west jamb); the east jamb starts at 12.5
@@ -102,11 +102,14 @@ def test_remembered_points_are_where_the_walls_are_whatever_the_heading(yaw_deg:
 STORAGE = [(9.0, 12.15, 14.0, 13.05), (8.0, 9.0, 24.0, 9.1), (8.0, 14.9, 24.0, 15.0)]
 
 
-def back_off_from_the_turn(memory: RearMemory) -> list[tuple[float, bool, bool]]:
+def back_off_from_the_turn(
+    memory: RearMemory, floors: list[Floor] | None = None
+) -> list[tuple[float, bool, bool]]:
     """Seed 1 base episode 7's goal search in storage: west along y 11.4 to (17.13, 11.4), a turn
     in place to -14 degrees, then straight back, a centimetre at a time, the scans kept as the
     control loop keeps them. Each step: (footprint gap to the scene, motion_clear on the
-    remembered and live echoes, reverse_seen)."""
+    remembered and live echoes, reverse_ok); ``floors`` gets each step's reverse_floor."""
+    floors = [] if floors is None else floors
     west = math.radians(-174.0)
     for x in np.arange(19.0, 17.13, -0.05):
         memory.add(ray_cast((x, 11.4, west), STORAGE), OdomPose(x, 11.4, west))
@@ -119,8 +122,9 @@ def back_off_from_the_turn(memory: RearMemory) -> list[tuple[float, bool, bool]]
         live = ray_cast(p, STORAGE)
         memory.add(live, OdomPose(*p))
         pts = np.concatenate((memory.points(OdomPose(*p)), scan_points(live, FP, 2.0)))
+        floors.append(reverse_floor(memory, OdomPose(*p), *BACK, 1.0, live))
         steps.append((footprint_gap(p, STORAGE), motion_clear(pts, *BACK, 1.0, FP),
-                      reverse_seen(memory, OdomPose(*p), *BACK, 1.0, FP, live)))
+                      memory.reverse_ok(OdomPose(*p), *BACK, 1.0, live)))
     return steps
 
 
@@ -135,13 +139,26 @@ def test_a_long_reverse_stops_where_the_floor_behind_was_not_seen_free() -> None
     assert stop >= hit - 20 and stop * 0.01 > 2.0
 
 
-def test_a_reverse_onto_floor_no_scan_saw_is_refused_and_the_way_in_is_not() -> None:
+def test_the_floor_behind_a_rack_face_seen_from_afar_is_hidden_not_unseen() -> None:
+    floors: list[Floor] = []
+    steps = back_off_from_the_turn(RearMemory(FP), floors)
+    stop = next(i for i, (_, clear, seen) in enumerate(steps) if not (clear and seen))
+    assert steps[stop][1] and floors[stop] is Floor.HIDDEN  # the floor stops it, no blind allowance
+    assert all(f is Floor.SEEN for f in floors[:stop])
+
+
+def test_a_robot_set_down_backs_blind_only_a_little_and_the_way_in_freely() -> None:
     memory = RearMemory(FP)
     here = (16.0, 11.4, 0.0)
     memory.add(ray_cast(here, STORAGE), OdomPose(*here))  # set down facing east: the rear unseen
-    assert not reverse_seen(memory, OdomPose(*here), *BACK, 1.0, FP)
-    assert reverse_seen(memory, OdomPose(*here), 0.05, 0.0, 1.0, FP)  # ahead is the live scan's
+    assert reverse_floor(memory, OdomPose(*here), *BACK, 1.0) is Floor.UNSEEN
+    assert memory.reverse_ok(OdomPose(16.0, 11.4, 0.0), 0.05, 0.0, 1.0)  # ahead is the live scan's
+    backed = [d for d in np.arange(0.0, 1.0, 0.01)
+              if memory.reverse_ok(OdomPose(16.0 - d, 11.4, 0.0), *BACK, 1.0)]
+    assert backed and max(backed) < BLIND_BACK_M <= max(backed) + 0.011  # then no further
+    assert backed == [pytest.approx(d) for d in np.arange(0.0, max(backed) + 1e-9, 0.01)]
+    # driven in from the west: the way back was seen, and no allowance is spent on it
     memory.clear()
-    for x in np.arange(15.0, 16.01, 0.1):  # driven in from the west: the way back was seen
+    for x in np.arange(15.0, 16.01, 0.1):
         memory.add(ray_cast((x, 11.4, 0.0), STORAGE), OdomPose(x, 11.4, 0.0))
-    assert reverse_seen(memory, OdomPose(*here), *BACK, 1.0, FP, ray_cast(here, STORAGE))
+    assert reverse_floor(memory, OdomPose(*here), *BACK, 1.0, ray_cast(here, STORAGE)) is Floor.SEEN
