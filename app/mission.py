@@ -621,6 +621,7 @@ class ControlLoop:
             reached_by=reached_by if reached else "",
             blocked=self._blocked_text(target),
             passing=self._passing is not None,
+            retreating=self._retreat and self._vantage is not None,
         )
         return report, match, (decision, search)
 

@@ -90,6 +90,7 @@ class TargetReport:
     reached_by: str = ""  # which rule said reached (logged with the transition)
     blocked: str = ""  # transit: why its doorway cannot be passed (the navigator routes around it)
     passing: bool = False  # transit: a doorway pass is under way (the leg time-out waits for its end)
+    retreating: bool = False  # goal: turned away from its view on purpose, to look again from behind
 
 
 @dataclass(frozen=True, slots=True)
@@ -475,7 +476,11 @@ class Navigator:
         if obs.doorway:
             self._doorway_t = self._now
         report = self._report()
-        if self.state == "approach_goal" and report is not None and report.m_s >= self.cfg.goal_m_s_min:
+        if (self.state == "approach_goal" and report is not None
+                and (report.m_s >= self.cfg.goal_m_s_min or report.retreating)):
+            # A retreat from a goal view seen too large turns the camera away from it, and RoomNet
+            # reads the room seen from there (warehouse-8 obstacles seed 1 episode 3, in the aisle
+            # facing dock-a's doorway: replanned into dock-a and lost its goal, 0.4 m off at 600 s).
             self._goal_seen_t = self._now
         if self._entered and room is not None and room == self._room:
             self._entry_confirmed |= self._run_len >= self.cfg.entry_confirm_cycles

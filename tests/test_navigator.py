@@ -437,6 +437,20 @@ def test_with_the_goal_view_in_sight_another_room_is_a_misread_until_a_long_run(
     assert cfg.goal_sight_s <= steps * DT + 1e-9 and steps < cfg.room_change_cycles
 
 
+def test_a_retreat_from_the_goal_view_counts_as_the_view_in_sight() -> None:
+    # warehouse-8 obstacles seed 1 episode 3: turned away from the goal view to look again from
+    # behind, the robot faced dock-a's doorway and RoomNet read dock-a: replanned, it lost its goal
+    cfg = replace(CFG, goal_sight_s=2.0, room_change_cycles=60)
+    sim = Sim(cfg)
+    sim.to_approach()
+    sim.tick(estimate=estimate("office"), target=sim.report(m_s=0.3, identified=True))
+    for _ in range(cfg.room_change_cycles - 1):  # the view out of sight, the retreat under way
+        sim.tick(estimate=estimate("dock"), target=sim.report(m_s=0.0, retreating=True))
+    assert sim.state == "approach_goal" and not [r for r in sim.nav.history if r.dest == "replan"]
+    sim.tick(estimate=estimate("dock"), target=sim.report(m_s=0.0, retreating=True))
+    assert [r for r in sim.nav.history if r.dest == "replan"]  # a run that long: believe RoomNet
+
+
 def test_a_room_changes_through_a_doorway_else_only_a_long_run_replans() -> None:
     """With the scanner's doorway report (Observation.doorway): in a room entered through a
     transit, a run off the plan with no doorway passed since doorway_grace_s before it began is a
