@@ -49,7 +49,16 @@ from app.perception import Perception, RoomEstimate
 from app.policy import GoalRule, ScoreTracker, SearchAction, SearchBehaviour, bearing, steer, visual_twist
 from app.rear_memory import RearMemory, motion_clear
 from app.safety import SafetyInterlock, SafetyState, turning_radius
-from app.seek import DoorPass, ExitCommand, ExitSearch, SeekConfig, drive_to, opening_for_bearing, turn_to
+from app.seek import (
+    DoorPass,
+    ExitCommand,
+    ExitSearch,
+    SeekConfig,
+    drive_to,
+    free_approach_m,
+    opening_for_bearing,
+    turn_to,
+)
 from app.topomap import TopoMap
 from hal.diffdrive import DiffDrive
 from hal.types import Camera, FloatArray, Frame, HalTimeout, Lidar, Scan, Twist
@@ -74,6 +83,8 @@ VANTAGE_STUCK_CYCLES = STUCK_CYCLES + 2 * (BACK_OFF_CYCLES + TURN_CYCLES)  # a s
 MAKE_ROOM_M = 0.3  # a turn in place the field refuses: back off at most this far to make room for it
 DOORWAY_CLEAR_M = 1.0  # just through a doorway, a turn in place waits until the robot is this far in ...
 DOORWAY_CLEAR_M_S = 0.15  # ... or clear of the jambs, driving on at this speed (_clear_of_doorway)
+APPROACH_NEAR_M = 0.9  # an exit's approach point comes no nearer than this (transit sets start ~1.3 m out)
+APPROACH_EVERY_S = 1.0  # ... and is looked at again this often while driven to
 PLAN_EVERY_S = 0.5  # the local plan is renewed this often (9 ms on this machine's core) ...
 PLAN_NEAR_M = 0.5  # ... and not used for the last this of the way (the point is in plain view)
 GOAL_PLAN_M = 1.5  # homing uses the local plan only while its goal estimate is farther than this
@@ -204,6 +215,7 @@ class ControlLoop:
         self._scanner_x = cfg.safety.footprint.scanner_x_m
         self._last_scan = -1
         self._exit: ExitCommand | None = None
+        self._approach: dict[int, tuple[float, float]] = {}  # opening id -> (when, approach distance)
         self._passing: DoorPass | None = None  # the doorway the identified transit lies in
         self._passing_since = 0.0
         self._door: DoorLook | None = None  # the door plan in use, and its last look
@@ -307,6 +319,7 @@ class ControlLoop:
         # the same exit again from the same room (lost, init_rotate, the same plan): the search goes
         # on from where it left off
         again = not came_through and target.kind == "transit" and _edge_key(target) == self._target_edge
+        first = not self._target_kind
         self._target_edge = _edge_key(target)
         self._target_id = target.id
         self._target_kind = target.kind
@@ -315,12 +328,17 @@ class ControlLoop:
         self.search.reset(now)
         self.goal_rule.reset()
         self.exit_search.reset()
+        self._approach.clear()
         self.homing.reset()
         self._last_bearing = None
-        # A new room (a transit reached) or a new start: the openings seen so far belong elsewhere.
+        # A new room (a transit reached) or a replan: the openings seen so far may belong elsewhere.
+        # The mission's first target keeps them: they were seen from where the robot stands, in
+        # init_rotate's whole turn (warehouse-4 obstacles seed 1 episode 9: storage's doorway to the
+        # dock, half blocked by a box, was seen 57 times in that turn and forgotten; from the
+        # north it never showed again, and the search went round storage for 400 s).
         if again:
             self.openings.carry_over()
-        else:
+        elif not first:
             self.openings.clear()
         self._passing = None
         self._passed = False
@@ -443,8 +461,13 @@ class ControlLoop:
         dst = target.edge.dst if target.kind == "transit" and target.edge is not None else None
         # Only while passing a doorway it committed to: standing before a doorway, the camera sees
         # the next room through it and RoomNet says so (not a transit view: it was not trained there).
+        # And only with the axle past the doorway's plane: a door plan that found no way on left
+        # the robot diagonal in warehouse-4's half-blocked dock doorway, 0.86 m short of it, and
+        # RoomNet's "dock" there began the next leg; its search turn and then the belief, back in
+        # storage, went round for 150 s (obstacles seed 1 episode 8).
         steady = (
             self._passing is not None
+            and self._passing.along > 0.0
             and estimate is not None
             and estimate.room_name == dst
             and float(estimate.belief.max()) >= nav.belief_min
@@ -540,7 +563,7 @@ class ControlLoop:
                     self._passing = DoorPass(o, self.openings.cfg.approach_m, self.exit_search.cfg)
                     self._passing_since = now
         else:
-            self._exit = self.exit_search.update(now, pose, self.openings)
+            self._exit = self.exit_search.update(now, pose, self.openings, self._approach_m)
         homing = self._goal_est is not None
         if self._vantage is not None:
             vx, vy = self._vantage
@@ -813,14 +836,20 @@ class ControlLoop:
         if refused and not self._turn_refused:
             log.info("turn_refused_rear", angular=round(twist.angular, 2))
         self._turn_refused = refused
-        twist = self._unstick(desired, Twist() if refused else twist)
         # Every move, backwards too, keeps the field off what is beside the robot: reversing or
         # turning on a backward arc brings an echo beside the front corners into the field, and an
         # echo left inside it holds the drives stopped for as long as it stays there. (The guard is
         # idempotent: a twist it already let through this cycle is not judged twice.)
-        if twist == guarded:
-            return twist
-        return field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+        twist = Twist() if refused else twist
+        if twist != guarded:
+            twist = field_guard(scan, twist, self.cfg.policy.avoidance, self.cfg.safety.footprint)
+        # The stuck count judges the twist that goes out: a turn made an arc that the guard then
+        # refused stood the robot still while the count saw it creep (warehouse-4 obstacles seed 1
+        # episode 8: wedged diagonally in the dock doorway beside its box, 350 s, no recovery).
+        out = self._unstick(desired, twist)
+        if out == twist:
+            return out
+        return field_guard(scan, out, self.cfg.policy.avoidance, self.cfg.safety.footprint)
 
     def _clear_of_doorway(self, scan: Scan, desired: Twist) -> Twist:
         """See clear_of_doorway: only just through a doorway (the room began there), not passing one."""
@@ -1046,6 +1075,22 @@ class ControlLoop:
         yaw = math.atan2(o.ny, o.nx)
         a = self.openings.cfg.approach_m
         return all(echoes.free(o.x - d * o.nx, o.y - d * o.ny, yaw) for d in np.arange(a, 0.0, -0.1))
+
+    def _approach_m(self, o: Opening) -> float:
+        """How far in front of opening ``o`` the exit search stands to look through it: its
+        approach distance, or nearer (down to APPROACH_NEAR_M) where the footprint would touch an
+        echo there; looked at again every APPROACH_EVERY_S while it is driven to."""
+        held = self._approach.get(o.id)
+        if held is not None and self._now - held[0] < APPROACH_EVERY_S:
+            return held[1]
+        pose = self.odometry.pose
+        echoes = Echoes(self._door_points(pose), self.cfg.safety.footprint, self.cfg.policy.avoidance,
+                        replace(self.door_cfg, margin_m=0.0), turning_radius(self.cfg.safety))
+        d = free_approach_m(o, echoes.free, self.openings.cfg.approach_m, APPROACH_NEAR_M)
+        if held is None or abs(held[1] - d) > 1e-6:
+            log.info("exit_approach", opening=o.id, approach_m=round(d, 2))
+        self._approach[o.id] = (self._now, d)
+        return d
 
     def _plan_door(self, pose: OdomPose, o: Opening) -> DoorPath | None:
         door = Passage(o.x, o.y, o.nx, o.ny, o.width, self.exit_search.cfg.passed_m)

@@ -749,10 +749,17 @@ class Navigator:
         unseen), and seeking the way into it from there goes nowhere. RoomNet sees that room
         through its doorway before the crossing, but not for that long. (Warehouse-8 obstacles
         episode 8: in the aisle, a 3 s read of dock-b replanned from there; RoomNet then read the
-        aisle for 58 s while the robot sought dock-b -> aisle, until the leg's 180 s time-out.)"""
+        aisle for 58 s while the robot sought dock-b -> aisle, until the leg's 180 s time-out.)
+        Not while a doorway pass is under way: its own rules say when it is through. Threading a
+        half-blocked doorway, the robot stands in it facing the next room for longer than that
+        (warehouse-4 obstacles seed 1 episode 8: 15 s, 0.9 m short of the dock doorway's plane,
+        replanned from the dock and sought the dock's exit from storage)."""
         target = self._target
         if (target is None or target.kind != "transit" or room == target.room
                 or self._run_len < self.cfg.room_change_cycles):
+            return False
+        report = self._report()
+        if report is not None and report.passing:
             return False
         return self._because(f"{self._run_text()}, ahead of {target.name}")
 

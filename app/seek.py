@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from app.odometry import OdomPose, wrap
@@ -29,6 +30,7 @@ __all__ = [
     "SeekConfig",
     "SeekPhase",
     "drive_to",
+    "free_approach_m",
     "opening_for_bearing",
     "turn_to",
 ]
@@ -102,7 +104,12 @@ class ExitSearch:
         """Identified (or a new target): the next search starts from the nearest candidate."""
         self._current = None
 
-    def update(self, now: float, pose: OdomPose, memory: OpeningMemory) -> ExitCommand | None:
+    def update(
+        self, now: float, pose: OdomPose, memory: OpeningMemory,
+        approach: Callable[[Opening], float] | None = None,
+    ) -> ExitCommand | None:
+        """``approach(opening)``: how far in front of it to stand and look (default the memory's
+        ``approach_m``; the caller's choice where that place is taken, see ``free_approach_m``)."""
         cfg = self.cfg
         opening = memory.get(self._current) if self._current is not None else None
         if opening is None or opening.rejected:
@@ -114,7 +121,7 @@ class ExitSearch:
             self._current = opening.id
             self._phase = SeekPhase.GO
             self._since, self._nearest = now, math.inf
-        ax, ay = opening.approach_point(memory.cfg.approach_m)
+        ax, ay = opening.approach_point(memory.cfg.approach_m if approach is None else approach(opening))
         if self._phase is SeekPhase.GO:
             away = math.hypot(ax - pose.x, ay - pose.y)
             if away < self._nearest - cfg.go_progress_m:
@@ -125,7 +132,7 @@ class ExitSearch:
             if away <= cfg.arrive_m:
                 self._phase, self._since = SeekPhase.FACE, now
             elif now - self._since > cfg.go_timeout_s:
-                return self._cross_off(now, pose, memory, opening)
+                return self._cross_off(now, pose, memory, opening, approach)
             else:
                 return ExitCommand(SeekPhase.GO, opening, drive_to(pose, ax, ay, cfg), (ax, ay))
         if self._phase is SeekPhase.FACE:
@@ -134,16 +141,34 @@ class ExitSearch:
             else:
                 return ExitCommand(SeekPhase.FACE, opening, turn_to(pose, opening.facing_yaw, cfg))
         if now - self._since >= cfg.look_s:
-            return self._cross_off(now, pose, memory, opening)
+            return self._cross_off(now, pose, memory, opening, approach)
         return ExitCommand(SeekPhase.LOOK, opening, Twist(0.0, 0.0))
 
     def _cross_off(
-        self, now: float, pose: OdomPose, memory: OpeningMemory, opening: Opening
+        self, now: float, pose: OdomPose, memory: OpeningMemory, opening: Opening,
+        approach: Callable[[Opening], float] | None,
     ) -> ExitCommand | None:
         memory.reject(opening.id)
         self.visited.append(opening.id)
         self._current = None
-        return self.update(now, pose, memory)
+        return self.update(now, pose, memory, approach)
+
+
+def free_approach_m(o: Opening, free: Callable[[float, float, float], bool], far_m: float, near_m: float,
+                    step_m: float = 0.1) -> float:
+    """The farthest distance in front of opening ``o``, from ``far_m`` down to ``near_m``, where
+    the robot may stand facing through it (``free(x, y, yaw)``: footprint and field clear); ``far_m``
+    where none is. (Warehouse-4's box in storage stands 1.5-2.4 m in front of the dock doorway, on
+    its axis: the approach point 1.5 m out lay against it, and in obstacles seed 1 episode 9 the
+    robot pushed at it for 40 s and crossed the real exit off unseen.)"""
+    yaw = o.facing_yaw
+    d = far_m
+    while d >= near_m - 1e-9:
+        x, y = o.approach_point(d)
+        if free(x, y, yaw):
+            return d
+        d -= step_m
+    return far_m
 
 
 def opening_for_bearing(

@@ -13,7 +13,9 @@ import pytest
 from app.bench.control import scene_echoes
 from app.config import AvoidanceConfig, FootprintConfig, SafetyConfig
 from app.door_plan import DoorPath, DoorPlanConfig, Echoes, Passage, plan_through
+from app.openings import Opening
 from app.safety import turning_radius
+from app.seek import free_approach_m
 from hal.sim.world import World, apply_variant, load_world
 
 FP, AV = FootprintConfig(), AvoidanceConfig()
@@ -93,3 +95,21 @@ def test_the_follower_drives_a_path_to_its_end_turns_and_reverses_included(obsta
         worst = max(worst, min(math.hypot(p[0] - px, p[1] - py) for p in follow.poses))
     assert follow.done()
     assert worst < 0.06
+
+
+def test_the_exit_searchs_approach_point_comes_nearer_where_a_box_takes_its_place(obstacles: World) -> None:
+    """obs-storage-1 stands 1.5-2.4 m in front of the dock doorway, on its axis, as seen from storage
+    (the opening as the scanner found it in obstacles seed 1 episode 9): 1.5 m out the footprint,
+    facing through, overlaps the box; the approach point comes in to where it is free. In the
+    unchanged scene it stays 1.5 m out."""
+    o = Opening(8.99, 3.31, -0.98, -0.22, 0.99)
+    here = (11.5, 5.0)
+    exact = dataclasses.replace(DoorPlanConfig(), margin_m=0.0)
+    boxed = Echoes(scene_echoes(obstacles, here), FP, AV, exact, TURN)
+    assert not boxed.free(*o.approach_point(1.5), o.facing_yaw)
+    d = free_approach_m(o, boxed.free, 1.5, 0.9)
+    assert 0.9 <= d < 1.5 and boxed.free(*o.approach_point(d), o.facing_yaw)
+    base = Echoes(scene_echoes(load_world("warehouse-4"), here), FP, AV, exact, TURN)
+    assert free_approach_m(o, base.free, 1.5, 0.9) == 1.5
+    # nowhere free (the whole axis taken): the configured distance, for the time-out to cross off
+    assert free_approach_m(o, lambda x, y, yaw: False, 1.5, 0.9) == 1.5

@@ -545,6 +545,20 @@ def test_in_the_room_the_leg_leads_to_for_a_long_run_replans_from_there() -> Non
     assert sim.state == "goal_reached"
 
 
+def test_the_next_room_read_through_a_doorway_being_passed_does_not_replan_from_there() -> None:
+    """Threading a half-blocked doorway the robot stands in it facing the next room, RoomNet reads
+    that room for longer than room_change_cycles, and the pass (``passing``) decides when it is
+    through; once the pass is over, the same long run replans from the next room as before."""
+    cfg = replace(CFG, room_change_cycles=40)
+    sim = Sim(cfg)
+    sim.to_seek("dock")
+    for _ in range(3 * cfg.room_change_cycles):
+        sim.tick(estimate=estimate("aisle"), target=sim.report(passing=True))
+    assert sim.state == "seek_transit" and str(sim.nav.status.plan[0]) == "dock->aisle"
+    sim.tick(estimate=estimate("aisle"), target=sim.report())
+    assert [str(e) for e in sim.nav.status.plan] == ["aisle->office"]
+
+
 def test_still_in_the_room_just_left_after_the_grace_is_a_false_reached_and_replans() -> None:
     cfg = replace(CFG, left_room_grace_s=3.0, left_room_cycles=8)
     sim = Sim(cfg)
