@@ -15,7 +15,8 @@ def test_the_exit_seen_while_turning_at_the_start_is_sought_and_passed_beside_th
     turn were forgotten when the first target was set, and the search went round storage for 400 s
     (b5f7f9c: 8.5 m off). Kept, and looked at from where the box leaves room, the doorway is the
     first exit visited and the robot stops at its goal in about 130 s."""
-    ep, result, logs = replay_episode("warehouse-4", 9, max_time_s=220.0, variant="obstacles", seed=1)
+    ep, result, logs = replay_episode("warehouse-4", 9, max_time_s=220.0, variant="obstacles",
+                                      planned_with=("base", "obstacles"), seed=1)
     assert (ep.start_room, ep.goal_room) == ("storage", "office")
     first = next(e for e in logs if e["event"] == "exit_approach")
     assert first["opening"] <= 2  # one of init_rotate's openings, not one found later ...

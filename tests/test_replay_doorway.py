@@ -18,6 +18,9 @@ def test_the_search_turn_after_a_doorway_waits_until_the_robot_is_clear_of_its_j
     reached = [e for e in logs if e["event"] == "nav_transition" and e["trigger"] == "transit_reached"]
     assert reached and reached[0]["t"] < 80.0, reached
     at = {round(t): (x, y) for t, x, y, _ in result.trajectory}
-    assert at[72][1] < 9.6 and at[85][1] > 9.9, (at[72], at[85])  # the storage wall's face is y 9.1
+    # (timed from the reached rule: since the openings seen in init_rotate are kept, it fires at
+    # 68 s, not 72 s; the storage wall's face is y 9.1)
+    t = round(reached[0]["t"])
+    assert at[t][1] < 9.6 and at[t + 13][1] > 9.9, (at[t], at[t + 13])
     assert not [e for e in logs if e["event"] == "turn_refused_rear"]
     assert result.collisions == 0

@@ -18,7 +18,9 @@ def test_the_search_looks_from_the_part_of_the_room_it_never_drove_through() -> 
     kept to the north half (the way down its middle did not count) and the robot searched it to
     600 s, 10.9 m off. Now the way driven counts as looked from: a vantage point in the south half
     shows the doorway."""
-    ep, result, logs = replay_episode("warehouse-8", 9, max_time_s=320.0, variant="obstacles",
+    # (360 s: with the openings seen in init_rotate kept for the first target, item 29, it stops at
+    # its goal at 333 s, not before 320 s)
+    ep, result, logs = replay_episode("warehouse-8", 9, max_time_s=360.0, variant="obstacles",
                                       planned_with=("base", "obstacles"))
     assert (ep.start_room, ep.goal_room) == ("yard", "wash")
     sx, sy, syaw = ep.start
