@@ -332,7 +332,7 @@ class ControlLoop:
         self.homing.reset()
         self._last_bearing = None
         # A new room (a transit reached) or a replan: the openings seen so far may belong elsewhere.
-        # The mission's first target keeps them: they were seen from where the robot stands, in
+        # A mission's first target keeps them: they were seen from where the robot stands, in
         # init_rotate's whole turn (warehouse-4 obstacles seed 1 episode 9: storage's doorway to the
         # dock, half blocked by a box, was seen 57 times in that turn and forgotten; from the
         # north it never showed again, and the search went round storage for 400 s).
@@ -730,6 +730,7 @@ class ControlLoop:
         if obs.goal is not None and self.navigator.goal is obs.goal:
             self._goal_features = self._pending_features
             self._abandoned = {}  # a new mission tries every doorway again (as the navigator does)
+            self._target_kind = ""  # ... and its first target keeps what its init_rotate saw
         self._command = cmd
         t4 = time.perf_counter()
         timings["navigator"] = (t4 - t3) * 1e3
