@@ -1064,15 +1064,19 @@ class ControlLoop:
         x, y = pts[:, 0], pts[:, 1]
         return np.column_stack((pose.x + c * x - s * y, pose.y + s * x + c * y))
 
+    def _exact_echoes(self, pose: OdomPose) -> Echoes:
+        """The scanned and remembered echoes for footprint-and-field tests without the door plan's
+        margin (the axis check and the exit search's approach point)."""
+        return Echoes(self._door_points(pose), self.cfg.safety.footprint, self.cfg.policy.avoidance,
+                      replace(self.door_cfg, margin_m=0.0), turning_radius(self.cfg.safety))
+
     def _axis_clear(self, pose: OdomPose, o: Opening) -> bool:
         """DoorPass's way is free: footprint and field clear at its approach point and at every
         0.1 m on from there along the axis to the doorway, facing through. (Without the guard's
         margin: an echo on the field's edge is nudge_through's to pass, as beside warehouse-8's
         wash rack, 0.41 m from the wash-yard doorway's axis; planning a way there instead made
         base episode 7 slower than its time-out.)"""
-        exact = replace(self.door_cfg, margin_m=0.0)
-        echoes = Echoes(self._door_points(pose), self.cfg.safety.footprint, self.cfg.policy.avoidance,
-                        exact, turning_radius(self.cfg.safety))
+        echoes = self._exact_echoes(pose)
         yaw = math.atan2(o.ny, o.nx)
         a = self.openings.cfg.approach_m
         return all(echoes.free(o.x - d * o.nx, o.y - d * o.ny, yaw) for d in np.arange(a, 0.0, -0.1))
@@ -1084,9 +1088,7 @@ class ControlLoop:
         held = self._approach.get(o.id)
         if held is not None and self._now - held[0] < APPROACH_EVERY_S:
             return held[1]
-        pose = self.odometry.pose
-        echoes = Echoes(self._door_points(pose), self.cfg.safety.footprint, self.cfg.policy.avoidance,
-                        replace(self.door_cfg, margin_m=0.0), turning_radius(self.cfg.safety))
+        echoes = self._exact_echoes(self.odometry.pose)
         d = free_approach_m(o, echoes.free, self.openings.cfg.approach_m, APPROACH_NEAR_M)
         if held is None or abs(held[1] - d) > 1e-6:
             log.info("exit_approach", opening=o.id, approach_m=round(d, 2))
